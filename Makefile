@@ -1,0 +1,63 @@
+# One-command set-up: every target bootstraps .venv (re-used while requirements.txt is unchanged)
+# and builds the package with colcon into install/, the layout `ros2 run` expects.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+PYTHON ?= python3
+VENV := .venv
+REQ_HASH := $(shell sha256sum requirements.txt | cut -c1-16)
+STAMP := $(VENV)/.requirements-$(REQ_HASH)
+SOURCES := $(shell find hessianforge_ros msg_adapters params -type f -not -name '*.pyc') setup.py setup.cfg package.xml
+
+# DDS stays on this host; each make run gets its own domain so parallel runs cannot cross-talk.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import random; print(random.randint(1, 100))')
+export FASTRTPS_DEFAULT_PROFILES_FILE := $(CURDIR)/params/fastdds.xml
+export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
+export PYTHONUNBUFFERED := 1
+
+# Run a command inside the venv with the colcon install sourced.
+IN_ENV = source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VENV) && source install/setup.bash &&
+
+DEMO_DIR := bags/demo
+DEMO_OUT := out/demo
+
+.PHONY: help venv build test test-all demo bench clean
+
+help:
+	@echo "make demo      simulate a street, bag it, replay it into the mapper node, save the mesh"
+	@echo "make test      set up everything, build, run the default test suite (< 15 min on 2 cores)"
+	@echo "make test-all  also the slow tests"
+	@echo "make bench     the benchmark scripts (print tables, write JSON under out/bench)"
+
+$(STAMP): requirements.txt
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11 or newer is required")'
+	rm -rf $(VENV)
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV)/bin/python -m pip install --quiet -r requirements.txt
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+install/.built: $(STAMP) $(SOURCES)
+	source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VENV) && \
+	  colcon --log-base log build --base-paths . --build-base build --install-base install \
+	  --event-handlers console_cohesion- 2>&1 | grep -v -e 'byte-compiling is disabled' -e "doesn't contain any 'local_setup" -e '^$$'
+	touch install/.built
+
+build: install/.built
+
+test: build
+	$(IN_ENV) python -m pytest -m "not slow" -q
+
+test-all: build
+	$(IN_ENV) python -m pytest -q
+
+demo: build
+	$(IN_ENV) bash bags/demo.sh $(DEMO_DIR) $(DEMO_OUT)
+
+bench: build
+	$(IN_ENV) for b in bench/*.py; do python $$b --out out/bench || exit 1; done
+
+clean:
+	rm -rf build install log out

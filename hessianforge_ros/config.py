@@ -1,0 +1,273 @@
+"""Typed settings for every part of the mapper, with defaults, validation and params-YAML loading.
+
+Each section is a dataclass; every field carries its allowed range or choices in its metadata, so
+that a bad value fails at load time with a message naming the key (``octree.leaf_size``) and what is
+allowed. Lengths are metres, times seconds, angles degrees.
+
+Files use the ROS 2 parameter-file layout, so the same YAML feeds the node and the offline tools::
+
+    /**:                      # or the node name, e.g. ``mapper:``
+      ros__parameters:
+        octree:
+          leaf_size: 0.2
+        trainer.steps_per_scan: 20   # dotted names work too
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration key is unknown, of the wrong type, or out of range."""
+
+
+def _f(default, help: str, *, min=None, max=None, min_exclusive=False, choices=None):
+    """A dataclass field with validation metadata."""
+    meta = {"help": help, "min": min, "max": max, "min_exclusive": min_exclusive, "choices": choices}
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class OctreeConfig:
+    leaf_size: float = _f(0.2, "edge of the finest feature node W (m)", min=0.0, min_exclusive=True)
+    levels: int = _f(3, "feature levels L; level n has node size W*2^n", min=1, max=8)
+    feature_dim: int = _f(8, "learnable feature size H per corner", min=1, max=256)
+    interpolation: str = _f("trilinear", "corner weights", choices=["trilinear", "smoothstep"])
+    feature_init_std: float = _f(1e-4, "std of the random initial corner features", min=0.0)
+
+
+@dataclass
+class DecoderConfig:
+    kind: str = _f("vcycle", "multigrid V-cycle decoder, or one plain MLP (ablation)",
+                   choices=["vcycle", "plain"])
+    hidden_dim: int = _f(128, "width of every hidden layer", min=1, max=4096)
+    hidden_layers: int = _f(2, "hidden layers per MLP", min=1, max=16)
+    latent_dim: int = _f(16, "size of the messages passed between V-cycle levels", min=1, max=1024)
+    activation: str = _f("softplus", "smooth activation (second derivatives must exist)",
+                         choices=["softplus", "silu", "tanh"])
+    softplus_beta: float = _f(10.0, "softplus sharpness (1/m scale of the kink)", min=0.0,
+                              min_exclusive=True)
+
+
+@dataclass
+class SamplingConfig:
+    rays_per_scan: int = _f(20000, "rays drawn from each scan for training", min=1)
+    surface_samples: int = _f(4, "samples per ray around the hit", min=0, max=64)
+    free_samples: int = _f(2, "samples per ray between sensor and hit", min=0, max=64)
+    surface_sigma: float = _f(0.1, "std of the surface samples along the ray (m)", min=0.0,
+                              min_exclusive=True)
+    truncation: float = _f(0.5, "signed-distance labels are clipped to +-truncation (m)", min=0.0,
+                           min_exclusive=True)
+    min_range: float = _f(1.5, "hits closer than this are ignored (m)", min=0.0)
+    max_range: float = _f(60.0, "hits farther than this are ignored (m)", min=0.0, min_exclusive=True)
+
+
+@dataclass
+class LossConfig:
+    bce_weight: float = _f(1.0, "lambda1: occupancy BCE", min=0.0)
+    sigmoid_scale: float = _f(0.05, "sigma of sigmoid(u/sigma) in the BCE (m)", min=0.0,
+                              min_exclusive=True)
+    eikonal_weight: float = _f(0.1, "lambda2: (|grad u| - 1)^2 on near-surface samples", min=0.0)
+    eikonal_band: float = _f(0.3, "|label| below which a sample is near-surface (m)", min=0.0,
+                             min_exclusive=True)
+    hessian_weight: float = _f(1e-6, "lambda3: biharmonic energy |lap^2 u|^2 (m^6 scale)", min=0.0)
+    hessian_mode: str = _f("hybrid", "off | hybrid (autograd Laplacian + finite-difference "
+                           "Laplacian of it) | autograd (reference, 4th order by autograd)",
+                           choices=["off", "hybrid", "autograd"])
+    hessian_samples: int = _f(512, "near-surface samples per step given the Hessian term", min=1)
+    fd_step: float = _f(0.05, "finite-difference step h of the hybrid biharmonic (m)", min=0.0,
+                        min_exclusive=True)
+
+
+@dataclass
+class ReplayConfig:
+    memory_mb: float = _f(256.0, "cap on the replay buffer's memory (MiB)", min=0.0, min_exclusive=True)
+    cell_size: float = _f(2.0, "edge of the balancing cells (m)", min=0.0, min_exclusive=True)
+    max_per_cell: int = _f(4096, "samples kept per cell; older ones are evicted first", min=1)
+
+
+@dataclass
+class TrainerConfig:
+    steps_per_scan: int = _f(20, "optimiser steps run for each new scan", min=0)
+    batch_size: int = _f(8192, "samples per step", min=1)
+    replay_fraction: float = _f(0.5, "share of each batch drawn from past scans", min=0.0, max=1.0)
+    learning_rate: float = _f(0.01, "Adam learning rate for features and decoder", min=0.0,
+                              min_exclusive=True)
+    decoder_weight_decay: float = _f(0.0, "L2 decay on decoder weights", min=0.0)
+    device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])
+    torch_threads: int = _f(1, "torch intra-op threads (0 leaves torch's default)", min=0)
+    seed: int = _f(0, "random seed", min=0)
+
+
+@dataclass
+class MesherConfig:
+    resolution: float = _f(0.1, "marching-cubes grid step (m)", min=0.0, min_exclusive=True)
+    block_cells: int = _f(32, "cells per edge of a meshing block", min=2, max=512)
+    chunk_points: int = _f(262144, "SDF points per query chunk (bounds memory)", min=1)
+    min_component_faces: int = _f(50, "connected components with fewer faces are dropped", min=0)
+    local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
+                             min_exclusive=True)
+
+
+@dataclass
+class RefineConfig:
+    enabled: bool = _f(True, "apply the test-time refinement")
+    iterations: int = _f(10, "refinement iterations", min=0)
+    step: float = _f(0.5, "eta in v <- v + eta*exp(-|Lv|)*(vbar - v)", min=0.0, max=1.0)
+    gate_scale: float = _f(1.0, "k in exp(-k|Lv|) (1/m); the paper uses 1", min=0.0)
+    tolerance: float = _f(1e-6, "stop when the mean vertex move drops below this (m)", min=0.0)
+    feature_preserving: bool = _f(False, "keep vertices on sharp edges fixed")
+    feature_angle: float = _f(45.0, "dihedral angle marking a sharp edge (deg)", min=0.0, max=180.0)
+    device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])
+
+
+@dataclass
+class OdometryConfig:
+    max_range: float = _f(100.0, "KISS-ICP max range (m)", min=0.0, min_exclusive=True)
+    min_range: float = _f(0.0, "KISS-ICP min range (m)", min=0.0)
+    voxel_size: float = _f(0.0, "KISS-ICP voxel size (m); 0 derives it from max_range", min=0.0)
+    deskew: bool = _f(True, "motion-compensate with per-point times when the cloud has them")
+
+
+@dataclass
+class NodeConfig:
+    input_topic: str = _f("points", "PointCloud2 input topic (remappable)")
+    map_frame: str = _f("map", "frame of the mesh, odometry and path")
+    sensor_frame: str = _f("lidar", "child frame of the odometry")
+    queue_size: int = _f(4, "scans waiting for training; the oldest is dropped when full", min=1)
+    mesh_period: float = _f(2.0, "seconds between mesh publications", min=0.0, min_exclusive=True)
+    status_period: float = _f(5.0, "seconds between status log lines", min=0.0, min_exclusive=True)
+    marker_max_triangles: int = _f(65536, "triangles per mesh marker chunk", min=1)
+    output_dir: str = _f("out", "where save_mesh / save_map / shutdown write files")
+    map_file: str = _f("", "checkpoint to continue mapping from (empty: start fresh)")
+    save_on_shutdown: bool = _f(True, "save mesh and poses on SIGINT/SIGTERM")
+
+
+@dataclass
+class MapperConfig:
+    """All settings, one section per part."""
+    octree: OctreeConfig = field(default_factory=OctreeConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    mesher: MesherConfig = field(default_factory=MesherConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    node: NodeConfig = field(default_factory=NodeConfig)
+
+    def __post_init__(self):
+        if self.sampling.min_range >= self.sampling.max_range:
+            raise ConfigError(f"sampling.min_range ({self.sampling.min_range}) must be below "
+                              f"sampling.max_range ({self.sampling.max_range})")
+
+
+def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
+    meta, typ = f.metadata, f.type
+    if typ == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if typ == "str":
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ConfigError(f"{key}: {value!r} is not one of {meta['choices']}")
+        return value
+    if typ == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    elif typ == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        value = float(value)
+    lo, hi = meta["min"], meta["max"]
+    if lo is not None and (value < lo or (meta["min_exclusive"] and value == lo)):
+        raise ConfigError(f"{key}: {value!r} is out of range, must be {'>' if meta['min_exclusive'] else '>='} {lo}"
+                          + (f" and <= {hi}" if hi is not None else ""))
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key}: {value!r} is out of range, must be <= {hi}")
+    return value
+
+
+def _sections() -> dict[str, type]:
+    return {f.name: f.default_factory for f in dataclasses.fields(MapperConfig)}
+
+
+def config_from_flat(values: Mapping[str, Any]) -> MapperConfig:
+    """Build a validated config from ``{"section.key": value}``; missing keys keep their defaults."""
+    sections = _sections()
+    chosen: dict[str, dict[str, Any]] = {name: {} for name in sections}
+    for key, value in values.items():
+        section, _, name = key.partition(".")
+        if section not in sections:
+            raise ConfigError(f"{key}: unknown section {section!r}; known: {sorted(sections)}")
+        fields = {f.name: f for f in dataclasses.fields(sections[section])}
+        if name not in fields:
+            raise ConfigError(f"{key}: unknown key; {section} has {sorted(fields)}")
+        chosen[section][name] = _check_value(key, fields[name], value)
+    return MapperConfig(**{name: cls(**chosen[name]) for name, cls in sections.items()})
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c.d": 2}`` -> ``{"a.b": 1, "c.d": 2}``."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def to_flat(cfg: MapperConfig) -> dict[str, Any]:
+    """The config as ``{"section.key": value}`` (the node declares these as ROS parameters)."""
+    return flatten(dataclasses.asdict(cfg))
+
+
+def load_config(path: str | Path | None, node_name: str = "mapper",
+                overrides: Mapping[str, Any] | None = None) -> MapperConfig:
+    """Read a ROS 2 params YAML (``/**`` entries first, then ``node_name``'s), apply overrides."""
+    values: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            doc = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{path}: cannot read params file: {exc}") from exc
+        if not isinstance(doc, Mapping):
+            raise ConfigError(f"{path}: expected a mapping of node names to ros__parameters")
+        known = ("/**", node_name, "/" + node_name, "/**/" + node_name)
+        for entry in known:
+            if entry in doc:
+                body = doc[entry]
+                if not isinstance(body, Mapping) or "ros__parameters" not in body:
+                    raise ConfigError(f"{path}: entry {entry!r} has no ros__parameters mapping")
+                params = body["ros__parameters"] or {}
+                if not isinstance(params, Mapping):
+                    raise ConfigError(f"{path}: {entry}.ros__parameters must be a mapping")
+                values.update(flatten(params))
+        others = [k for k in doc if k not in known]
+        if others and not any(k in doc for k in known):
+            raise ConfigError(f"{path}: no entry for node {node_name!r} or '/**' (found {others})")
+    values.update(overrides or {})
+    try:
+        return config_from_flat(values)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}" if path is not None else str(exc)) from None
+
+
+def describe() -> str:
+    """Every key with its default and help text (for --help epilogues and docs)."""
+    lines = []
+    for section, cls in _sections().items():
+        for f in dataclasses.fields(cls):
+            lines.append(f"  {section}.{f.name} = {f.default!r}  # {f.metadata['help']}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""ROS 2 messages <-> numpy arrays (no torch)."""
