@@ -1,0 +1,114 @@
+"""Pose, quaternion and stamp conversions."""
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+
+from msg_adapters.poses import (append_to_path, matrix_to_odometry, matrix_to_pose,
+                                matrix_to_pose_stamped, matrix_to_quaternion, pose_to_matrix,
+                                quaternion_to_matrix, seconds_to_time, time_to_seconds)
+
+
+def random_rotations(rng, n):
+    """Uniform random rotations, plus the near-singular cases of quaternion extraction."""
+    q = rng.normal(size=(n, 4))
+    rotations = [quaternion_to_matrix(v) for v in q]
+    for axis in np.eye(3):  # 180 degrees about each axis, and about a diagonal
+        rotations.append(2 * np.outer(axis, axis) - np.eye(3))
+    d = np.ones(3) / np.sqrt(3)
+    rotations += [2 * np.outer(d, d) - np.eye(3), np.eye(3)]
+    return rotations
+
+
+def random_pose(rng, rotation):
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    t[:3, 3] = rng.uniform(-100, 100, 3)
+    return t
+
+
+def test_rotation_matrix_is_orthonormal():
+    rng = np.random.default_rng(0)
+    for r in random_rotations(rng, 50):
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_quaternion_round_trip():
+    rng = np.random.default_rng(1)
+    for r in random_rotations(rng, 200):
+        q = matrix_to_quaternion(r)
+        assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12) and q[3] >= 0
+        np.testing.assert_allclose(quaternion_to_matrix(q), r, atol=1e-9)
+
+
+def test_quaternion_convention_and_sign():
+    # 90 degrees about z, (x, y, z, w) order.
+    s = np.sqrt(0.5)
+    np.testing.assert_allclose(quaternion_to_matrix([0, 0, s, s]),
+                               [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    q = np.array([0.1, -0.2, 0.3, -0.9])
+    q /= np.linalg.norm(q)
+    np.testing.assert_allclose(matrix_to_quaternion(quaternion_to_matrix(q)), -q, atol=1e-12)
+    np.testing.assert_allclose(quaternion_to_matrix(5 * q), quaternion_to_matrix(q), atol=1e-15)
+
+
+def test_invalid_inputs():
+    with pytest.raises(ValueError, match="norm"):
+        quaternion_to_matrix([0, 0, 0, 0])
+    with pytest.raises(ValueError, match="not a rotation"):
+        matrix_to_quaternion(2 * np.eye(3))
+    with pytest.raises(ValueError, match="not a rotation"):
+        matrix_to_quaternion(np.diag([1.0, 1.0, -1.0]))  # a reflection
+    with pytest.raises(ValueError, match="shape"):
+        matrix_to_pose(np.eye(3))
+
+
+def test_pose_messages_round_trip():
+    rng = np.random.default_rng(2)
+    for r in random_rotations(rng, 30):
+        t = random_pose(rng, r)
+        np.testing.assert_allclose(pose_to_matrix(matrix_to_pose(t)), t, atol=1e-9)
+        stamped = matrix_to_pose_stamped(t, 12.5, "map")
+        assert isinstance(stamped, PoseStamped) and stamped.header.frame_id == "map"
+        np.testing.assert_allclose(pose_to_matrix(stamped), t, atol=1e-9)
+
+
+def test_odometry_fields():
+    rng = np.random.default_rng(3)
+    t = random_pose(rng, random_rotations(rng, 1)[0])
+    odom = matrix_to_odometry(t, 1_700_000_000.5, "odom", "base_link")
+    assert (odom.header.frame_id, odom.child_frame_id) == ("odom", "base_link")
+    assert (odom.header.stamp.sec, odom.header.stamp.nanosec) == (1_700_000_000, 500_000_000)
+    np.testing.assert_allclose(pose_to_matrix(odom), t, atol=1e-9)
+    twist = odom.twist.twist
+    assert [twist.linear.x, twist.linear.y, twist.linear.z, twist.angular.z] == [0, 0, 0, 0]
+    moving = matrix_to_odometry(t, 0.0, "odom", "base_link", linear=[1, 2, 3], angular=[0, 0, 0.5])
+    assert (moving.twist.twist.linear.y, moving.twist.twist.angular.z) == (2.0, 0.5)
+
+
+def test_path_append_and_trim():
+    path = Path()
+    path.header.frame_id = "map"
+    for k in range(5):
+        t = np.eye(4)
+        t[0, 3] = k
+        assert append_to_path(path, t, 10.0 + k, max_poses=3) is path
+    assert [p.pose.position.x for p in path.poses] == [2.0, 3.0, 4.0]
+    assert all(p.header.frame_id == "map" for p in path.poses)
+    assert time_to_seconds(path.header.stamp) == pytest.approx(14.0)
+    assert time_to_seconds(path.poses[-1].header.stamp) == pytest.approx(14.0)
+
+
+@pytest.mark.parametrize("seconds,sec,nanosec", [
+    (0.0, 0, 0),
+    (1.5, 1, 500_000_000),
+    (1_700_000_000.123456, 1_700_000_000, 123_456_000),
+    (2.9999999999, 3, 0),  # rounds up into the next second
+    (-0.25, -1, 750_000_000),
+])
+def test_stamps(seconds, sec, nanosec):
+    stamp = seconds_to_time(seconds)
+    assert stamp.sec == sec and abs(stamp.nanosec - nanosec) <= 1000
+    assert 0 <= stamp.nanosec < 1_000_000_000
+    assert time_to_seconds(stamp) == pytest.approx(seconds, abs=1e-6)
