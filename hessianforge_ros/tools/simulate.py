@@ -1,0 +1,156 @@
+"""Simulate a LiDAR drive down a procedural street and write it as a KITTI sequence with ground truth.
+
+Output folder::
+
+    velodyne/NNNNNN.bin        float32 x y z intensity, sensor frame (m)
+    velodyne_times/NNNNNN.bin  float32 per-point time (s) relative to the scan stamp
+    times.txt                  scan stamps (s), 1 / rate apart, the first at 0
+    poses.txt, calib.txt       T_world_lidar at each scan start (Tr = identity, so camera = LiDAR poses)
+    gt_mesh.ply                the street surface, in the same world frame as poses.txt
+    scene.json                 every setting used, seed included
+
+Poses are in the street's world frame (not relative to the first scan), so gt_mesh.ply and the poses
+line up without any alignment.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
+from hessianforge_ros.datasets.lidar import LidarConfig, scan
+from hessianforge_ros.datasets.scene import StreetConfig, make_street
+
+
+@dataclass
+class Trajectory:
+    """The sensor path: along +x at ``speed`` with a gentle lateral sway and small yaw changes.
+
+    Lengths in metres, times in seconds, angles in radians.
+    """
+
+    start_x: float = 20.0
+    speed: float = 8.0  # m/s
+    height: float = 1.73  # sensor above the road
+    sway_amplitude: float = 0.4  # lateral offset from y = 0
+    sway_period: float = 6.0
+    yaw_amplitude: float = 0.02  # on top of the path heading
+    yaw_period: float = 4.3
+
+    def pose(self, t: float) -> np.ndarray:
+        """T_world_sensor (4, 4) at time ``t`` (s) since the start."""
+        phase = 2.0 * np.pi * t / self.sway_period
+        lateral_velocity = self.sway_amplitude * 2.0 * np.pi / self.sway_period * np.cos(phase)
+        yaw = np.arctan2(lateral_velocity, self.speed) + self.yaw_amplitude * np.sin(2.0 * np.pi * t / self.yaw_period)
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+        pose[:3, 3] = [self.start_x + self.speed * t, self.sway_amplitude * np.sin(phase), self.height]
+        return pose
+
+
+def _frames(mesh, trajectory: Trajectory, lidar_cfg: LidarConfig, count: int, distortion: bool,
+            rng: np.random.Generator) -> Iterator[Frame]:
+    """Scan ``count`` sweeps along the trajectory; each frame's pose is the pose at its scan start."""
+    intersector = RayMeshIntersector(mesh)
+    for k in range(count):
+        start = trajectory.pose(k / lidar_cfg.rate)
+        end = trajectory.pose((k + 1) / lidar_cfg.rate) if distortion else None
+        sweep = scan(intersector, start, lidar_cfg, rng, pose_end=end)
+        yield Frame(points=sweep.points, intensity=sweep.intensity, times=sweep.times,
+                    stamp=k / lidar_cfg.rate, pose=start, index=k)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="simulate",
+        description="Drive a simulated spinning LiDAR down a seeded procedural street and write the scans "
+                    "as a KITTI odometry sequence, with the ground-truth mesh (gt_mesh.ply) and the "
+                    "settings (scene.json).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                        help="output folder (created; an earlier sequence there is replaced)")
+    parser.add_argument("--frames", type=int, default=50, help="number of scans")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the street layout and of the sensor noise")
+    parser.add_argument("--noise", type=float, default=0.02, help="std of the range noise along each ray (m)")
+    parser.add_argument("--beams", type=int, default=64, help="vertical beams (+2.0 to -24.8 deg)")
+    parser.add_argument("--columns", type=int, default=2048, help="firings per revolution")
+    parser.add_argument("--speed", type=float, default=8.0, help="driving speed (m/s)")
+    parser.add_argument("--dropout", type=float, default=0.0, help="probability that a return is lost")
+    parser.add_argument("--max-range", type=float, default=80.0, help="maximum range (m)")
+    parser.add_argument("--distortion", action="store_true",
+                        help="move the sensor during each sweep (points in the sensor frame at their capture time)")
+    parser.add_argument("--bag", action="store_true",
+                        help="also write a ROS 2 bag of the sequence into the output folder")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns the exit code."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.frames < 1 or args.speed < 0:
+        parser.error(f"--frames must be >= 1 and --speed >= 0, got {args.frames} and {args.speed}")
+    write_bag = None
+    if args.bag:
+        try:
+            from hessianforge_ros.datasets.rosbag import write_bag
+        except ModuleNotFoundError as error:
+            if error.name != "hessianforge_ros.datasets.rosbag":
+                raise
+            print("simulate: --bag: bag writing is not available yet "
+                  "(hessianforge_ros.datasets.rosbag is missing)", file=sys.stderr)
+            return 2
+    try:
+        lidar_cfg = LidarConfig(beams=args.beams, columns=args.columns, range_noise=args.noise,
+                                dropout=args.dropout, max_range=args.max_range)
+    except ValueError as error:
+        parser.error(str(error))
+    trajectory = Trajectory(speed=args.speed)
+    travel = args.speed * args.frames / lidar_cfg.rate
+    street_cfg = StreetConfig(length=2.0 * trajectory.start_x + travel, seed=args.seed)
+
+    out_dir: Path = args.out
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mesh = make_street(street_cfg)
+    rng = np.random.default_rng([args.seed, 1])
+    frames = _frames(mesh, trajectory, lidar_cfg, args.frames, args.distortion, rng)
+    write_kitti_sequence(out_dir, tqdm(frames, total=args.frames, desc="simulate", unit="scan"))
+
+    tmp = out_dir / f".gt_mesh.ply.tmp{os.getpid()}"
+    mesh.export(tmp, file_type="ply")
+    os.replace(tmp, out_dir / "gt_mesh.ply")
+    scene = {
+        "seed": args.seed,
+        "frames": args.frames,
+        "distortion": args.distortion,
+        "street": dataclasses.asdict(street_cfg),
+        "lidar": dataclasses.asdict(lidar_cfg),
+        "trajectory": dataclasses.asdict(trajectory),
+    }
+    _atomic_write_text(out_dir / "scene.json", json.dumps(scene, indent=2) + "\n")
+    if write_bag is not None:
+        write_bag(out_dir)
+    print(f"simulate: wrote {args.frames} scans, gt_mesh.ply ({len(mesh.faces)} faces) and scene.json to {out_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
