@@ -1,0 +1,75 @@
+"""Training samples and their signed-distance labels from one posed scan.
+
+For a ray from the sensor origin o to a hit p at range r (unit direction d), a sample at distance t
+along the ray, o + t*d, gets the projective signed distance label r - t (metres), clipped to
++-truncation: positive between sensor and surface, negative behind it (see ``field``).
+
+* surface samples: t = r + sigma*eps, eps ~ N(0, 1) clipped to +-3, i.e. a band around the hit;
+* free-space samples: t ~ U(0, r - 3*sigma), between the sensor and the surface band.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .config import SamplingConfig
+
+SURFACE, FREE = 0, 1
+
+
+@dataclass
+class Samples:
+    """Sample positions (M,3) m, labels (M,) m, kind (M,) uint8 (SURFACE or FREE)."""
+    points: torch.Tensor
+    labels: torch.Tensor
+    kind: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.labels.numel())
+
+    def select(self, index: torch.Tensor) -> "Samples":
+        return Samples(self.points[index], self.labels[index], self.kind[index])
+
+    @staticmethod
+    def cat(parts: list["Samples"]) -> "Samples":
+        return Samples(torch.cat([p.points for p in parts]), torch.cat([p.labels for p in parts]),
+                       torch.cat([p.kind for p in parts]))
+
+
+def valid_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig) -> torch.Tensor:
+    """(N,3) world hits, (3,) origin -> (N,) bool: finite and within [min_range, max_range]."""
+    r = torch.linalg.norm(points - origin, dim=-1)
+    return torch.isfinite(r) & (r >= cfg.min_range) & (r <= cfg.max_range)
+
+
+def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
+                generator: torch.Generator | None = None) -> Samples:
+    """Draw surface and free-space samples along up to ``cfg.rays_per_scan`` rays of a scan.
+
+    Args: points (N,3) world-frame hits (m); origin (3,) sensor position in the world (m).
+    """
+    dev = points.device
+    keep = valid_rays(points, origin, cfg)
+    hits = points[keep]
+    if hits.shape[0] > cfg.rays_per_scan:
+        pick = torch.randperm(hits.shape[0], generator=generator, device="cpu")[: cfg.rays_per_scan]
+        hits = hits[pick.to(dev)]
+    ray = hits - origin
+    r = torch.linalg.norm(ray, dim=-1, keepdim=True)  # (R,1)
+    d = ray / r
+    sigma = cfg.surface_sigma
+
+    def rand(*shape, normal=False):
+        fn = torch.randn if normal else torch.rand
+        return fn(*shape, generator=generator, device="cpu").to(dev)
+
+    eps = rand(hits.shape[0], cfg.surface_samples, normal=True).clamp_(-3.0, 3.0)
+    t_surf = r + sigma * eps
+    free_end = (r - 3.0 * sigma).clamp(min=0.0)
+    t_free = rand(hits.shape[0], cfg.free_samples) * free_end
+    t = torch.cat([t_surf, t_free], dim=1)  # (R,S)
+    kind = torch.cat([torch.full_like(t_surf, SURFACE), torch.full_like(t_free, FREE)], dim=1)
+    pts = origin + d[:, None, :] * t[..., None]
+    labels = (r - t).clamp(-cfg.truncation, cfg.truncation)
+    return Samples(pts.reshape(-1, 3), labels.reshape(-1), kind.reshape(-1).to(torch.uint8))

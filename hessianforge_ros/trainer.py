@@ -1,0 +1,153 @@
+"""Incremental optimisation of the neural SDF, one posed scan at a time.
+
+Each scan is sampled along its rays, the octree grows to cover its surface samples, and the samples
+join a replay buffer; every optimiser step then mixes samples of the newest scan with samples
+replayed from the whole map, so old regions are not forgotten. One Adam optimiser lives across all
+scans: when the octree's feature matrices grow, their moment estimates are carried over.
+
+Thread safety: every mutation and step holds ``lock``; ``snapshot()`` takes it briefly to copy the
+field, so a mesher thread can work on a consistent copy while training goes on.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .config import MapperConfig
+from .device import pick_device
+from .field import NeuralSDF
+from .losses import bce_loss, eikonal_loss, gradient, hessian_energy, stencil_inside
+from .replay import ReplayBuffer
+from .sampling import SURFACE, Samples, sample_scan
+
+
+@dataclass
+class TrainStats:
+    scans: int = 0
+    steps: int = 0
+    train_seconds: float = 0.0
+    last_losses: dict = field(default_factory=dict)
+
+    def steps_per_second(self) -> float:
+        return self.steps / self.train_seconds if self.train_seconds > 0 else 0.0
+
+
+def as_tensor(a, device: torch.device) -> torch.Tensor:
+    """numpy or torch array -> float32 tensor on ``device``."""
+    t = torch.from_numpy(np.asarray(a, dtype=np.float32)) if not isinstance(a, torch.Tensor) else a
+    return t.to(device, torch.float32)
+
+
+class Trainer:
+    def __init__(self, cfg: MapperConfig, field_: NeuralSDF | None = None):
+        self.cfg = cfg
+        self.device = pick_device(cfg.trainer.device)
+        if cfg.trainer.torch_threads > 0:
+            torch.set_num_threads(cfg.trainer.torch_threads)
+        torch.manual_seed(cfg.trainer.seed)
+        self.generator = torch.Generator().manual_seed(cfg.trainer.seed)
+        self.field = field_ if field_ is not None else NeuralSDF(cfg.octree, cfg.decoder, self.device)
+        self.replay = ReplayBuffer(cfg.replay, self.device)
+        self.optimizer = torch.optim.Adam([
+            {"params": list(self.field.octree.features.parameters()), "weight_decay": 0.0},
+            {"params": list(self.field.decoder.parameters()),
+             "weight_decay": cfg.trainer.decoder_weight_decay},
+        ], lr=cfg.trainer.learning_rate)
+        self.current: Samples | None = None
+        self.stats = TrainStats()
+        self.lock = threading.RLock()
+
+    # ------------------------------------------------------------------ data
+    def add_scan(self, points_world, origin) -> int:
+        """Sample a posed scan, grow the octree over it, queue its samples. Returns the sample count.
+
+        Args: points_world (N,3) hits in the world frame (m); origin (3,) sensor position (m).
+        """
+        pts = as_tensor(points_world, self.device)
+        org = as_tensor(origin, self.device).reshape(3)
+        samples = sample_scan(pts, org, self.cfg.sampling, self.generator)
+        with self.lock:
+            replaced = self.field.octree.allocate(samples.points[samples.kind == SURFACE])
+            self._carry_optimizer_state(replaced)
+            samples = samples.select(self.field.octree.inside(samples.points))
+            self.current = samples
+            self.replay.add(samples)
+            self.stats.scans += 1
+        return len(samples)
+
+    def _carry_optimizer_state(self, replaced: dict) -> None:
+        """Point the optimiser at grown feature matrices, padding Adam's moments with zeros."""
+        params = self.optimizer.param_groups[0]["params"]
+        for old, new in replaced.values():
+            params[[i for i, p in enumerate(params) if p is old][0]] = new
+            state = self.optimizer.state.pop(old, None)
+            if state:
+                for key in ("exp_avg", "exp_avg_sq"):
+                    grown = torch.zeros_like(new)
+                    grown[: state[key].shape[0]] = state[key]
+                    state[key] = grown
+                self.optimizer.state[new] = state
+
+    # ------------------------------------------------------------------ optimisation
+    def _batch(self) -> Samples:
+        b = self.cfg.trainer.batch_size
+        n_replay = int(round(b * self.cfg.trainer.replay_fraction)) if len(self.replay) else 0
+        cur = self.current
+        idx = torch.randint(len(cur), (b - n_replay,), generator=self.generator).to(self.device)
+        return Samples.cat([cur.select(idx), self.replay.draw(n_replay, self.generator)])
+
+    def losses(self, batch: Samples) -> dict[str, torch.Tensor]:
+        """The weighted loss terms of one batch (keys bce, eikonal, hessian, total)."""
+        lc = self.cfg.loss
+        need_grad = lc.eikonal_weight > 0
+        x = batch.points.detach().requires_grad_(need_grad)
+        sdf, inside = self.field(x)
+        terms = {"bce": lc.bce_weight * bce_loss(sdf[inside], batch.labels[inside], lc.sigmoid_scale)}
+        near = inside & (batch.labels.abs() < lc.eikonal_band)
+        if need_grad and near.any():
+            terms["eikonal"] = lc.eikonal_weight * eikonal_loss(gradient(sdf, x)[near])
+        if lc.hessian_mode != "off" and lc.hessian_weight > 0:
+            cand = torch.nonzero(near & (batch.kind == SURFACE)).flatten()[: lc.hessian_samples]
+            xs = batch.points[cand]
+            xs = xs[stencil_inside(self.field.octree.inside, xs, lc.fd_step)]
+            if xs.shape[0]:
+                terms["hessian"] = lc.hessian_weight * hessian_energy(
+                    self.field.sdf, xs, lc.hessian_mode, lc.fd_step)
+        terms["total"] = sum(terms.values())
+        return terms
+
+    def step(self) -> dict[str, float]:
+        """One optimiser step on a mixed batch; returns the loss terms as floats."""
+        with self.lock:
+            if self.current is None or len(self.current) == 0:
+                return {}
+            t0 = time.perf_counter()
+            terms = self.losses(self._batch())
+            self.optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            self.optimizer.step()
+            self.stats.steps += 1
+            self.stats.train_seconds += time.perf_counter() - t0
+            self.stats.last_losses = {k: float(v.detach()) for k, v in terms.items()}
+            return self.stats.last_losses
+
+    def train_scan(self, points_world, origin, steps: int | None = None) -> dict[str, float]:
+        """add_scan, then ``steps`` (default: trainer.steps_per_scan) optimiser steps."""
+        self.add_scan(points_world, origin)
+        losses = {}
+        for _ in range(self.cfg.trainer.steps_per_scan if steps is None else steps):
+            losses = self.step()
+        return losses
+
+    # ------------------------------------------------------------------ outputs
+    def snapshot(self) -> NeuralSDF:
+        """A frozen copy of the current field (consistent: taken between two steps)."""
+        with self.lock:
+            return self.field.frozen_copy()
+
+    def memory_bytes(self) -> int:
+        return self.field.octree.memory_bytes() + self.replay.memory_bytes()
