@@ -36,6 +36,12 @@ def mlp(cfg: DecoderConfig, n_in: int, n_out: int) -> nn.Sequential:
         layers += [nn.Linear(width, cfg.hidden_dim), _activation(cfg)]
         width = cfg.hidden_dim
     layers.append(nn.Linear(width, n_out))
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            # variance-preserving init: messages from the coarse levels pass through up to 2L-1
+            # MLPs on their way to the output and would fade away under torch's default init
+            nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+            nn.init.zeros_(layer.bias)
     return nn.Sequential(*layers)
 
 

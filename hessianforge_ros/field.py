@@ -33,12 +33,18 @@ class NeuralSDF(nn.Module):
 
     @torch.no_grad()
     def query(self, points: torch.Tensor, chunk: int = 262144) -> tuple[torch.Tensor, torch.Tensor]:
-        """Chunked, gradient-free evaluation of any number of points (bounded memory)."""
-        sdf = torch.empty(points.shape[0], device=self.device_)
-        inside = torch.empty(points.shape[0], dtype=torch.bool, device=self.device_)
-        for start in range(0, points.shape[0], chunk):
-            part = points[start:start + chunk].to(self.device_, torch.float32)
-            sdf[start:start + chunk], inside[start:start + chunk] = self(part)
+        """Gradient-free evaluation of any number of points in chunks of bounded memory.
+
+        Returns sdf (N,) metres, NaN outside the mapped region, and inside (N,) bool. The decoder
+        only runs on inside points.
+        """
+        points = points.to(self.device_, torch.float32)
+        inside = self.octree.inside(points)
+        sdf = torch.full((points.shape[0],), float("nan"), device=self.device_)
+        idx = torch.nonzero(inside).flatten()
+        for start in range(0, idx.numel(), chunk):
+            part = idx[start:start + chunk]
+            sdf[part] = self(points[part])[0]
         return sdf, inside
 
     def frozen_copy(self) -> "NeuralSDF":

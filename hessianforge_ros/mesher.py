@@ -1,0 +1,145 @@
+"""Masked, chunked SDF grid -> marching cubes -> cleaned world-frame triangle mesh.
+
+Space is cut into cubic blocks of ``block_cells`` grid cells (edge ``block_cells * resolution`` m) on a
+global grid anchored at the origin, so neighbouring blocks share their boundary samples exactly. Only
+blocks overlapping allocated leaf nodes are meshed, and inside a block only *observed* cells (all 8
+corners inside allocated leaves) keep their triangles: no surface is invented in unknown space.
+
+``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the timer's
+cheap path), ``full_mesh`` re-meshes everything (the save service).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import trimesh
+from skimage.measure import marching_cubes
+
+from .config import MesherConfig
+from .field import NeuralSDF
+
+OUTSIDE_VALUE = 1.0  # SDF stand-in (m) at unobserved grid points; their cells are dropped anyway
+
+
+def _empty():
+    return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+
+
+class Mesher:
+    def __init__(self, cfg: MesherConfig):
+        self.cfg = cfg
+        self.res = float(cfg.resolution)
+        self.cells = int(cfg.block_cells)
+        self.block_size = self.cells * self.res
+        self.cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    # ------------------------------------------------------------------ blocks
+    def blocks(self, field: NeuralSDF, lo=None, hi=None) -> np.ndarray:
+        """(K,3) int block coordinates overlapping allocated leaves, optionally inside the box [lo, hi] (m)."""
+        leaves = field.octree.leaf_coords().cpu().numpy()
+        if leaves.shape[0] == 0:
+            return np.zeros((0, 3), dtype=np.int64)
+        w = field.octree.leaf_size
+        first = np.floor(leaves * w / self.block_size).astype(np.int64)
+        last = np.floor(((leaves + 1) * w - 1e-9) / self.block_size).astype(np.int64)
+        spans = [first]
+        for axis_mask in range(1, 8):  # a leaf may straddle block borders on each axis
+            pick = np.array([(axis_mask >> a) & 1 for a in range(3)], dtype=bool)
+            spans.append(np.where(pick, last, first))
+        blocks = np.unique(np.concatenate(spans), axis=0)
+        if lo is not None:
+            b_lo = blocks * self.block_size
+            b_hi = b_lo + self.block_size
+            keep = np.all((b_hi >= np.asarray(lo)) & (b_lo <= np.asarray(hi)), axis=1)
+            blocks = blocks[keep]
+        return blocks
+
+    def _grid(self, block: np.ndarray) -> np.ndarray:
+        """((cells+1)^3, 3) float32 grid points of a block (m), in C order of (i, j, k)."""
+        n = self.cells + 1
+        idx = np.stack(np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij"), -1)
+        return ((idx.reshape(-1, 3) + block * self.cells) * self.res).astype(np.float32)
+
+    # ------------------------------------------------------------------ meshing
+    def mesh_blocks(self, field: NeuralSDF, blocks: np.ndarray) -> dict:
+        """Mesh the given blocks -> {block key: (vertices (V,3) m, faces (F,3))} (empty blocks omitted)."""
+        out = {}
+        n = self.cells + 1
+        per_group = max(1, self.cfg.chunk_points // (n**3))
+        for g in range(0, len(blocks), per_group):
+            group = blocks[g:g + per_group]
+            pts = np.concatenate([self._grid(b) for b in group])
+            sdf, inside = field.query(torch.from_numpy(pts), chunk=self.cfg.chunk_points)
+            sdf = sdf.cpu().numpy().reshape(len(group), n, n, n)
+            inside = inside.cpu().numpy().reshape(len(group), n, n, n)
+            for b, values, ins in zip(group, sdf, inside):
+                mesh = self._mesh_block(b, values, ins)
+                if mesh is not None:
+                    out[tuple(int(v) for v in b)] = mesh
+        return out
+
+    def _mesh_block(self, block, values: np.ndarray, inside: np.ndarray):
+        c = self.cells
+        observed = np.ones((c, c, c), dtype=bool)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    observed &= inside[dx:dx + c, dy:dy + c, dz:dz + c]
+        if not observed.any():
+            return None
+        seen = values[inside]
+        if seen.min() > 0 or seen.max() < 0:  # no zero crossing among observed samples
+            return None
+        vol = np.where(inside, values, OUTSIDE_VALUE).astype(np.float32)
+        verts, faces, _, _ = marching_cubes(vol, level=0.0, gradient_direction="descent")
+        # Each triangle lies in one cell; keep those whose cell was observed.
+        cell = np.clip(np.floor(verts[faces].mean(axis=1)).astype(np.int64), 0, c - 1)
+        faces = faces[observed[cell[:, 0], cell[:, 1], cell[:, 2]]]
+        if faces.shape[0] == 0:
+            return None
+        used, faces = np.unique(faces, return_inverse=True)
+        origin = np.asarray(block) * c
+        return (verts[used] + origin) * self.res, faces.reshape(-1, 3)
+
+    # ------------------------------------------------------------------ assembly
+    def _assemble(self) -> trimesh.Trimesh:
+        parts = list(self.cache.values())
+        if not parts:
+            return trimesh.Trimesh(*_empty(), process=False)
+        offsets = np.cumsum([0] + [p[0].shape[0] for p in parts[:-1]])
+        verts = np.concatenate([p[0] for p in parts])
+        faces = np.concatenate([p[1] + o for p, o in zip(parts, offsets)])
+        # Vertices on shared block faces come from the same grid samples: weld them in grid units.
+        key = np.round(verts / self.res * 1024.0).astype(np.int64)
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        verts, faces = verts[first], inverse.reshape(-1)[faces]
+        faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+        return self._drop_small_components(verts, faces)
+
+    def _drop_small_components(self, verts, faces) -> trimesh.Trimesh:
+        mesh = trimesh.Trimesh(verts, faces, process=False)
+        if self.cfg.min_component_faces > 0 and len(faces):
+            labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
+            sizes = np.bincount(labels)
+            mesh.update_faces(sizes[labels] >= self.cfg.min_component_faces)
+            mesh.remove_unreferenced_vertices()
+        return mesh
+
+    def full_mesh(self, field: NeuralSDF) -> trimesh.Trimesh:
+        """Re-mesh every allocated block (refreshes the cache) and return the whole map's mesh."""
+        self.cache = self.mesh_blocks(field, self.blocks(field))
+        return self._assemble()
+
+    def update(self, field: NeuralSDF, center) -> trimesh.Trimesh:
+        """Re-mesh the blocks within ``local_radius`` of ``center`` (3,) m, keep the rest cached."""
+        r = self.cfg.local_radius
+        center = np.asarray(center, dtype=float)
+        blocks = self.blocks(field, center - r, center + r)
+        for key in [k for k in self.cache if self._in_box(k, center - r, center + r)]:
+            del self.cache[key]
+        self.cache.update(self.mesh_blocks(field, blocks))
+        return self._assemble()
+
+    def _in_box(self, key, lo, hi) -> bool:
+        b_lo = np.asarray(key) * self.block_size
+        return bool(np.all((b_lo + self.block_size >= lo) & (b_lo <= hi)))

@@ -1,0 +1,115 @@
+"""The engine end to end on the analytic scene: accuracy, no forgetting, finite losses."""
+import numpy as np
+import pytest
+import torch
+
+import scenes
+from hessianforge_ros.config import config_from_flat
+from hessianforge_ros.trainer import Trainer
+
+TRAJECTORY = [np.array([x, -1.0, 1.5]) for x in np.linspace(-5.0, 6.0, 6)]
+
+
+def small_config(**overrides):
+    """CPU-sized settings: narrow MLPs and small batches, same method."""
+    values = {"decoder.hidden_dim": 32, "decoder.latent_dim": 8, "trainer.batch_size": 2048,
+              "sampling.rays_per_scan": 8000, "trainer.steps_per_scan": 40, "loss.hessian_samples": 64,
+              "trainer.torch_threads": 2}
+    values.update(overrides)
+    return config_from_flat(values)
+
+
+def surface_error(trainer, exact, near=None):
+    """RMS of the predicted SDF (m) at exact surface points (|grad u| ~ 1: distance to the zero set)."""
+    pts = torch.from_numpy(exact)
+    sdf, inside = trainer.field.query(pts)
+    assert inside.float().mean() > 0.8
+    return float(sdf[inside].pow(2).mean().sqrt())
+
+
+def dense_region(points, origins, radius=6.0):
+    d = np.min(np.linalg.norm(points[:, None, :2] - np.asarray(origins)[None, :, :2], axis=2), axis=1)
+    return points[d < radius]
+
+
+def test_zero_level_set_within_2cm_rms_of_the_true_surface():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+    rng = np.random.default_rng(0)
+    exact_all = []
+    for origin in TRAJECTORY:
+        noisy, exact = scenes.scan(origin, noise=0.02, rng=rng, max_range=12.0)
+        exact_all.append(exact)
+        tr.train_scan(noisy, origin)
+    for _ in range(200):
+        tr.step()
+    exact = dense_region(np.concatenate(exact_all)[::3], TRAJECTORY)
+    rms = surface_error(tr, exact)
+    print(f"surface RMS {rms * 100:.2f} cm over {len(exact)} points")
+    assert rms < 0.02
+
+
+def test_region_a_is_not_forgotten_while_training_region_b():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 30}))
+    rng = np.random.default_rng(1)
+    a_origins = TRAJECTORY[:3]
+    exact_a = []
+    for o in a_origins:
+        noisy, exact = scenes.scan(o, noise=0.01, rng=rng, max_range=8.0, x_limit=(-9.0, -0.5))
+        exact_a.append(exact)
+        tr.train_scan(noisy, o)
+    for _ in range(60):
+        tr.step()
+    exact_a = dense_region(np.concatenate(exact_a)[::3], a_origins, 5.0)
+    before = surface_error(tr, exact_a)
+    for o in TRAJECTORY[3:]:
+        noisy, _ = scenes.scan(o, noise=0.01, rng=rng, max_range=8.0, x_limit=(0.5, 12.0))
+        tr.train_scan(noisy, o, steps=60)
+    after = surface_error(tr, exact_a)
+    print(f"region A RMS before {before * 100:.2f} cm, after B {after * 100:.2f} cm")
+    assert after - before < 0.01
+
+
+def test_thousand_steps_with_every_term_stay_finite():
+    tr = Trainer(small_config(**{"trainer.batch_size": 512, "loss.hessian_mode": "hybrid",
+                                 "loss.hessian_samples": 32, "loss.hessian_weight": 1e-4,
+                                 "sampling.rays_per_scan": 2000, "decoder.hidden_dim": 16}))
+    rng = np.random.default_rng(2)
+    noisy, _ = scenes.scan(TRAJECTORY[2], noise=0.05, rng=rng, beams=16, columns=180)
+    noisy[::50] += rng.normal(0, 1.0, noisy[::50].shape).astype(np.float32)  # outliers
+    tr.add_scan(noisy, TRAJECTORY[2])
+    seen = set()
+    for _ in range(1000):
+        losses = tr.step()
+        seen |= set(losses)
+        assert all(np.isfinite(v) for v in losses.values()), losses
+    assert {"bce", "eikonal", "hessian"} <= seen
+    for p in tr.field.parameters():
+        assert torch.isfinite(p).all()
+
+
+def test_optimizer_state_survives_octree_growth():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+    noisy, _ = scenes.scan(TRAJECTORY[0], noise=0.01, max_range=6.0)
+    tr.train_scan(noisy, TRAJECTORY[0], steps=3)
+    params_before = list(tr.optimizer.param_groups[0]["params"])
+    noisy, _ = scenes.scan(TRAJECTORY[-1], noise=0.01, max_range=6.0)
+    tr.train_scan(noisy, TRAJECTORY[-1], steps=1)
+    current = list(tr.field.octree.features.parameters())
+    assert [id(p) for p in tr.optimizer.param_groups[0]["params"]] == [id(p) for p in current]
+    assert any(a is not b for a, b in zip(params_before, current)), "the octree should have grown"
+    for p in current:
+        state = tr.optimizer.state[p]
+        assert state["exp_avg"].shape == p.shape
+
+
+def test_snapshot_is_independent_of_further_training():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+    noisy, exact = scenes.scan(TRAJECTORY[1], noise=0.01, max_range=6.0)
+    tr.train_scan(noisy, TRAJECTORY[1], steps=5)
+    snap = tr.snapshot()
+    q = torch.from_numpy(exact[:1000])
+    before = snap.query(q)[0].clone()
+    for _ in range(5):
+        tr.step()
+    assert torch.allclose(snap.query(q)[0], before, equal_nan=True)
+    assert not torch.allclose(tr.field.query(q)[0], before, equal_nan=True)
