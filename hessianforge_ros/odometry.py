@@ -1,0 +1,37 @@
+"""LiDAR odometry: KISS-ICP through its Python API, with deskewing from per-point times."""
+from __future__ import annotations
+
+import numpy as np
+from kiss_icp.config.parser import load_config as kiss_default_config
+from kiss_icp.kiss_icp import KissICP
+
+from .config import OdometryConfig
+
+
+class Odometry:
+    """Scan-to-map registration. Poses are T_world_lidar (4,4), world = the first scan's frame."""
+
+    def __init__(self, cfg: OdometryConfig):
+        kiss = kiss_default_config(None)
+        kiss.data.max_range = cfg.max_range
+        kiss.data.min_range = cfg.min_range
+        kiss.data.deskew = cfg.deskew
+        kiss.mapping.voxel_size = cfg.voxel_size if cfg.voxel_size > 0 else cfg.max_range / 100.0
+        self.cfg = cfg
+        self.icp = KissICP(kiss)
+
+    def register(self, points: np.ndarray, times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Register one scan.
+
+        Args: points (N,3) sensor frame (m); times (N,) per-point seconds (any offset) or None.
+        Returns: pose (4,4) T_world_lidar, and the range-filtered, deskewed points (M,3) in the sensor
+        frame (KISS-ICP deskews to the scan's reference time, the one the pose refers to).
+        """
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        if times is not None and self.cfg.deskew and len(times) and np.ptp(times) > 0:
+            t = np.asarray(times, dtype=np.float64)
+            stamps = (t - t.min()) / np.ptp(t)  # KISS-ICP expects the sweep normalised to [0, 1]
+        else:
+            stamps = np.array([], dtype=np.float64)
+        frame, _ = self.icp.register_frame(pts, stamps)
+        return self.icp.last_pose.copy(), np.asarray(frame)
