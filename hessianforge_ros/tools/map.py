@@ -1,0 +1,174 @@
+"""``map``: offline reconstruction of a KITTI-layout folder or a rosbag2 with the node's engine.
+
+Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
+DIR/run.json (timings, peak memory, settings). With ``--poses odometry`` the scans are posed by
+KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame is anchored
+at the first ground-truth pose so the mesh lands in the dataset's world frame (for evaluation).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import atomic
+from ..config import ConfigError, describe, load_config, to_flat
+
+
+@dataclass
+class Scan:
+    points: np.ndarray            # (N,3) sensor frame, m
+    times: np.ndarray | None      # (N,) s or None
+    stamp: float                  # s
+    gt_pose: np.ndarray | None    # (4,4) T_world_lidar or None
+
+
+def kitti_scans(path: Path, start: int, count: int | None) -> tuple[int, Iterator[Scan]]:
+    from ..datasets.kitti import KittiSequence
+    seq = KittiSequence(path)
+    stop = len(seq) if count is None else min(len(seq), start + count)
+
+    def gen():
+        for i in range(start, stop):
+            f = seq[i]
+            yield Scan(f.points, f.times, f.stamp, f.pose)
+    return max(0, stop - start), gen()
+
+
+def bag_scans(path: Path, topic: str | None, gt_topic: str, start: int, count: int | None):
+    from ..datasets import rosbag
+    info = rosbag.bag_info(path)
+    gt = None
+    if gt_topic in info.topics:
+        stamps, poses = rosbag.read_odometry(path, gt_topic)
+        gt = dict(zip(np.round(stamps, 6), poses))
+    clouds = sum(n for name, (msgtype, n) in info.topics.items()
+                 if msgtype == "sensor_msgs/msg/PointCloud2" and (topic is None or name == topic))
+    total = max(0, min(clouds, start + count) if count is not None else clouds) - start
+
+    def gen():
+        for i, (stamp, cloud) in enumerate(rosbag.read_clouds(path, topic)):
+            if i < start:
+                continue
+            if count is not None and i >= start + count:
+                return
+            pose = gt.get(round(stamp, 6)) if gt else None
+            yield Scan(cloud.xyz, cloud.times, stamp, pose)
+    return total, gen()
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        prog="map", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Reconstruct a mesh offline from a KITTI-layout folder (velodyne/*.bin, times.txt, "
+                    "poses.txt, calib.txt) or a rosbag2 of PointCloud2, with the same engine as the node.",
+        epilog="Outputs: DIR/mesh.ply, DIR/poses.txt (KITTI rows, LiDAR -> world), DIR/run.json.\n"
+               "Parameters (set them in the --params YAML, ROS 2 parameter-file format):\n" + describe())
+    p.add_argument("sequence", type=Path, help="KITTI sequence folder or rosbag2 (folder or .mcap/.db3)")
+    p.add_argument("--params", type=Path, help="params YAML (e.g. params/kitti.yaml); defaults otherwise")
+    p.add_argument("--poses", choices=["gt", "odometry"], default="odometry",
+                   help="ground-truth poses from the input, or KISS-ICP odometry (default)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--start", type=int, default=0, help="first scan index (default 0)")
+    p.add_argument("--frames", type=int, default=None, help="number of scans (default: all)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps per scan (default: params)")
+    p.add_argument("--final-steps", type=int, default=0, help="extra steps after the last scan (default 0)")
+    p.add_argument("--topic", default=None, help="bag PointCloud2 topic (default: the only one)")
+    p.add_argument("--gt-topic", default="/ground_truth", help="bag ground-truth Odometry topic")
+    p.add_argument("--no-refine", action="store_true", help="skip the test-time mesh refinement")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a parameter, e.g. --set trainer.steps_per_scan=10 (YAML value syntax)")
+    return p.parse_args(argv)
+
+
+def _overrides(items):
+    import yaml
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        cfg = load_config(args.params, overrides=_overrides(args.set))
+    except ConfigError as exc:
+        print(f"map: {exc}", file=sys.stderr)
+        return 2
+    if args.no_refine:
+        cfg.refine.enabled = False
+    if not args.sequence.exists():
+        print(f"map: {args.sequence}: no such file or folder", file=sys.stderr)
+        return 2
+    from ..mapper import Mapper  # heavy imports (torch) after argument checks
+    is_kitti = (args.sequence / "velodyne").is_dir()
+    try:
+        total, scans = (kitti_scans(args.sequence, args.start, args.frames) if is_kitti else
+                        bag_scans(args.sequence, args.topic, args.gt_topic, args.start, args.frames))
+        mapper = Mapper(cfg, use_odometry=args.poses == "odometry")
+        t0 = time.perf_counter()
+        anchor, n = None, 0
+        timing = {"odometry_s": 0.0, "training_s": 0.0}
+        for scan in tqdm(scans, total=total, desc="map", unit="scan"):
+            pose = None
+            if args.poses == "gt":
+                if scan.gt_pose is None:
+                    raise ValueError(f"{args.sequence}: --poses gt but scan at {scan.stamp:.3f} s has no pose")
+                pose = scan.gt_pose
+            t1 = time.perf_counter()
+            pose, world = mapper.register(scan.points, scan.times, scan.stamp, pose)
+            if args.poses == "odometry" and scan.gt_pose is not None:
+                anchor = scan.gt_pose if anchor is None else anchor
+                pose = anchor @ pose
+                mapper.poses[-1] = (scan.stamp, pose)
+                world = (world @ anchor[:3, :3].T + anchor[:3, 3]).astype(np.float32)
+            t2 = time.perf_counter()
+            mapper.integrate(world, pose[:3, 3], args.steps)
+            timing["odometry_s"] += t2 - t1
+            timing["training_s"] += time.perf_counter() - t2
+            n += 1
+        if n == 0:
+            raise ValueError(f"{args.sequence}: no scans read")
+        for _ in tqdm(range(args.final_steps), desc="final steps", disable=args.final_steps == 0):
+            mapper.trainer.step()
+        t3 = time.perf_counter()
+        mesh = mapper.full_mesh(refine=False)
+        timing["meshing_s"] = time.perf_counter() - t3
+        t4 = time.perf_counter()
+        mesh = mapper.refine(mesh)
+        timing["refine_s"] = time.perf_counter() - t4
+        timing["total_s"] = time.perf_counter() - t0
+    except (ValueError, OSError) as exc:
+        print(f"map: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic.export_mesh(mesh, args.out / "mesh.ply")
+    mapper.save_poses(args.out / "poses.txt")
+    run = {
+        "sequence": str(args.sequence), "poses": args.poses, "scans": n,
+        "timing": timing, "steps": mapper.trainer.stats.steps,
+        "steps_per_second": mapper.trainer.stats.steps_per_second(),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "octree_mb": mapper.trainer.field.octree.memory_bytes() / 2**20,
+        "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
+        "settings": to_flat(cfg),
+    }
+    atomic.write_text(args.out / "run.json", json.dumps(run, indent=2) + "\n")
+    print(json.dumps({k: run[k] for k in ("scans", "steps", "timing", "mesh")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
