@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# make demo: simulate a street once, replay its bag into the mapper node, save and score the mesh.
+# Usage: bags/demo.sh DEMO_DIR OUT_DIR   (run inside the built environment; see the Makefile)
+set -euo pipefail
+demo=${1:-bags/demo}
+out=${2:-out/demo}
+: "${ROS_AUTOMATIC_DISCOVERY_RANGE:?run through make demo (DDS must stay on this host)}"
+lib=install/hessianforge_ros/lib/hessianforge_ros
+
+if [ ! -d "$demo/bag" ]; then
+  echo "== simulating the demo street (first run only)"
+  rm -rf "$demo"
+  "$lib/simulate" --frames 50 --seed 7 --noise 0.02 --beams 64 --columns 1024 --out "$demo" --bag
+fi
+
+mkdir -p "$out"
+rm -f "$out/mesh.ply" "$out/poses.txt"
+echo "== starting the mapper node (log: $out/mapper.log)"
+"$lib/mapper" --ros-args --params-file params/demo.yaml -p node.output_dir:="$out" >"$out/mapper.log" 2>&1 &
+node=$!
+trap 'kill -INT $node 2>/dev/null || true' EXIT
+
+echo "== replaying $demo/bag into it"
+"$lib/replay" "$demo/bag" --topics /points --rate 0.5 --wait-for-subscribers --wait-timeout 60
+sleep 5  # let training take the last queued scans
+echo "== stopping the node: it saves the mesh and poses on shutdown"
+kill -INT $node
+wait $node
+trap - EXIT
+tail -n 5 "$out/mapper.log"
+
+echo "== scoring the mesh against the exact ground truth (odometry frame = first scan's sensor frame)"
+python - "$demo" "$out" <<'PY'
+import sys, numpy as np, trimesh
+from hessianforge_ros.datasets.kitti import KittiSequence
+demo, out = sys.argv[1:]
+gt = trimesh.load(f"{demo}/gt_mesh.ply")
+first = KittiSequence(demo)[0].pose          # T_world_lidar0: odometry starts at identity there
+gt.apply_transform(np.linalg.inv(first))     # ground truth into the odometry frame
+gt.export(f"{out}/gt_in_odometry_frame.ply")
+PY
+"$lib/evaluate" "$out/mesh.ply" "$out/gt_in_odometry_frame.ply" --threshold 0.1 --plot "$out/mesh_error.png" | tee "$out/metrics.json"
+echo "== demo done: $out/mesh.ply, $out/poses.txt, $out/mesh_error.png, $out/metrics.json"

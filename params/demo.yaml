@@ -1,0 +1,23 @@
+# The `make demo` street on a 2-core CPU: the paper's method with narrower MLPs and smaller batches.
+/**:
+  ros__parameters:
+    decoder:
+      hidden_dim: 64
+      latent_dim: 16
+    sampling:
+      rays_per_scan: 8000
+      max_range: 40.0
+    loss:
+      hessian_samples: 128
+    trainer:
+      steps_per_scan: 15
+      batch_size: 4096
+      torch_threads: 1
+    mesher:
+      resolution: 0.1
+      local_radius: 20.0
+    node:
+      input_topic: points
+      queue_size: 4
+      mesh_period: 3.0
+      output_dir: out/demo
