@@ -117,12 +117,12 @@ class MesherConfig:
 @dataclass
 class RefineConfig:
     enabled: bool = _f(True, "apply the test-time refinement")
-    iterations: int = _f(10, "refinement iterations", min=0)
+    iterations: int = _f(3, "refinement iterations (more over-smooths curved parts: see README)", min=0)
     step: float = _f(0.5, "eta in v <- v + eta*exp(-|Lv|)*(vbar - v)", min=0.0, max=1.0)
     gate_scale: float = _f(1.0, "k in exp(-k|Lv|) (1/m); the paper uses 1", min=0.0)
     tolerance: float = _f(1e-6, "stop when the mean vertex move drops below this (m)", min=0.0)
-    feature_preserving: bool = _f(False, "keep vertices on sharp edges fixed")
-    feature_angle: float = _f(45.0, "dihedral angle marking a sharp edge (deg)", min=0.0, max=180.0)
+    feature_preserving: bool = _f(False, "vertices on sharp edges move only along them; corners stay fixed")
+    feature_angle: float = _f(45.0, "dihedral angle marking a sharp edge, and turn angle marking a corner (deg)", min=0.0, max=180.0)
     device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])
 
 

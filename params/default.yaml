@@ -21,7 +21,7 @@
       resolution: 0.1       # m
     refine:
       enabled: true
-      iterations: 10
+      iterations: 3
     node:
       input_topic: points
       map_frame: map
