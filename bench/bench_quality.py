@@ -1,0 +1,619 @@
+"""Reconstruction quality of the mapper's ablations and of classical baselines on one simulated street.
+
+    python bench/bench_quality.py --out out/bench [--frames 100] [--seed 0] [--noise 0.02]
+                                  [--beams 64] [--columns 2048] [--steps N] [--params FILE]
+                                  [--cpu-small] [--rows plain vcycle hessian refine tsdf poisson]
+
+One seeded street is simulated into OUT/sim (kept when it exists with the same settings). Every
+learned row runs the offline mapper (``tools/map.py``) in this process with ground-truth poses:
+
+1. ``plain``   one plain MLP decoder, no Hessian loss, no refinement
+2. ``vcycle``  multi-scale V-cycle decoder, no Hessian loss, no refinement
+3. ``hessian`` + the hybrid Hessian (biharmonic) loss
+4. ``refine``  + the test-time mesh refinement (the full method)
+
+and two classical baselines:
+
+5. ``tsdf``    ray-based TSDF fusion at the mesher's voxel size, written with numpy in this file
+               (projective truncated SDF along each LiDAR ray, weighted averages in a sparse voxel
+               hash, marching cubes from scikit-image); Open3D is not among the project's
+               requirements, so its TSDF integrator is not used
+6. ``poisson`` screened Poisson reconstruction, only when ``import open3d`` works
+
+Every mesh is scored against OUT/sim/gt_mesh.ply with ``metrics.evaluate_mesh`` (F-score threshold
+0.1 m) inside the region that all predictions cover (``metrics.common_region``), so that parts of
+the street no scan saw do not dominate completeness. Smoothness is the mean absolute curvature of
+the mesh at vertices where the ground truth is planar. Writes OUT/quality.md, OUT/quality.json and
+OUT/quality.png (meshes side by side, coloured by their distance to the ground truth).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from hessianforge_ros import atomic, metrics
+from hessianforge_ros.config import load_config
+
+ROWS = {
+    "plain": "plain MLP",
+    "vcycle": "V-cycle decoder",
+    "hessian": "+ Hessian loss",
+    "refine": "+ refinement",
+    "tsdf": "TSDF fusion (ray-based, numpy)",
+    "poisson": "screened Poisson (Open3D)",
+}
+ORDER = list(ROWS)
+LEARNED = {
+    "plain": (["decoder.kind=plain", "loss.hessian_mode='off'"], False),
+    "vcycle": (["decoder.kind=vcycle", "loss.hessian_mode='off'"], False),
+    "hessian": (["decoder.kind=vcycle", "loss.hessian_mode=hybrid"], False),
+    "refine": (["decoder.kind=vcycle", "loss.hessian_mode=hybrid"], True),
+}
+ABLATION = ["plain", "vcycle", "hessian", "refine"]
+# Narrow networks and small batches, for quick checks on a laptop-class CPU.
+CPU_SMALL = [
+    "decoder.hidden_dim=32", "decoder.latent_dim=8", "octree.feature_dim=4",
+    "sampling.rays_per_scan=2000", "trainer.batch_size=1024", "loss.hessian_samples=128",
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# Resource measurement
+
+
+class PeakRSS:
+    """Peak resident memory of this process (MB) while the block runs, sampled every 20 ms."""
+
+    def __init__(self, period: float = 0.02):
+        self.period = period
+        self.peak_mb = 0.0
+        self._stop = threading.Event()
+
+    @staticmethod
+    def current_mb() -> float:
+        try:
+            with open("/proc/self/statm") as f:
+                pages = int(f.read().split()[1])
+            return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except (OSError, ValueError):
+            import resource
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak_mb = max(self.peak_mb, self.current_mb())
+            self._stop.wait(self.period)
+
+    def __enter__(self):
+        self.peak_mb = self.current_mb()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak_mb = max(self.peak_mb, self.current_mb())
+        return False
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulation
+
+
+def simulate(sim_dir: Path, args) -> bool:
+    """Simulate the street into ``sim_dir`` unless it holds one with the same settings.
+
+    Returns True when it simulated, False when it kept the existing sequence.
+    """
+    settings = {"frames": args.frames, "seed": args.seed, "noise": args.noise,
+                "beams": args.beams, "columns": args.columns}
+    marker = sim_dir / "bench_settings.json"
+    if marker.exists() and (sim_dir / "gt_mesh.ply").exists() and (sim_dir / "scene.json").exists():
+        try:
+            if json.loads(marker.read_text()) == settings:
+                print(f"simulation: keeping {sim_dir} (same settings)")
+                return False
+        except (OSError, ValueError):
+            pass
+    from hessianforge_ros.tools import simulate as sim_tool
+    argv = ["--out", str(sim_dir), "--frames", str(args.frames), "--seed", str(args.seed),
+            "--noise", str(args.noise), "--beams", str(args.beams), "--columns", str(args.columns)]
+    if marker.exists():
+        marker.unlink()
+    rc = sim_tool.main(argv)
+    if rc != 0:
+        raise SystemExit(f"simulation failed with exit code {rc}")
+    atomic.write_text(marker, json.dumps(settings, indent=2) + "\n")
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# Ray-based TSDF fusion
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def _pack(keys: np.ndarray) -> np.ndarray:
+    k = keys.astype(np.int64) + _OFFSET
+    return (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
+
+
+def _unpack(codes: np.ndarray) -> np.ndarray:
+    return np.stack([(codes >> (2 * _BITS)) & _MASK, (codes >> _BITS) & _MASK, codes & _MASK],
+                    axis=1) - _OFFSET
+
+
+def _reduce(codes: np.ndarray, sdf_w: np.ndarray, w: np.ndarray):
+    unique, inverse = np.unique(codes, return_inverse=True)
+    return (unique, np.bincount(inverse, weights=sdf_w, minlength=len(unique)),
+            np.bincount(inverse, weights=w, minlength=len(unique)))
+
+
+class RayTSDF:
+    """Projective truncated signed distance fusion of LiDAR rays into a sparse voxel hash.
+
+    For every ray from the sensor origin o to the hit at range r along the unit direction d, the
+    voxels whose centres c lie within ``truncation`` of the hit along the ray receive the
+    projective signed distance sdf = r - d.(c - o) (positive in front of the surface), clipped to
+    +-truncation, with weight 1. Each voxel keeps the sums of weight * sdf and of weight; its TSDF
+    is their ratio. Voxels are addressed by packed 21-bit integer indices (a sparse hash held as
+    sorted arrays), merged with the running map after every few scans.
+    """
+
+    def __init__(self, voxel: float, truncation: float, min_range: float, max_range: float):
+        self.voxel, self.truncation = float(voxel), float(truncation)
+        self.min_range, self.max_range = float(min_range), float(max_range)
+        self.codes = np.zeros(0, np.int64)
+        self.sdf_w = np.zeros(0)
+        self.weight = np.zeros(0)
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def integrate(self, points_world: np.ndarray, origin: np.ndarray, chunk: int = 20000) -> None:
+        origin = np.asarray(origin, dtype=np.float64)
+        delta = np.asarray(points_world, dtype=np.float64) - origin
+        ranges = np.linalg.norm(delta, axis=1)
+        keep = (ranges > self.min_range) & (ranges < self.max_range)
+        delta, ranges = delta[keep], ranges[keep]
+        dirs = delta / ranges[:, None]
+        step = 0.5 * self.voxel  # half a voxel: no voxel along the band is skipped
+        offsets = np.arange(-self.truncation - step, self.truncation + step + 1e-9, step)
+        for start in range(0, len(ranges), chunk):
+            r, d = ranges[start:start + chunk], dirs[start:start + chunk]
+            t = r[:, None] + offsets[None, :]                                  # (R, S)
+            x = origin + d[:, None, :] * t[..., None]                          # (R, S, 3)
+            keys = np.floor(x / self.voxel).astype(np.int64)
+            centres = (keys + 0.5) * self.voxel
+            sdf = r[:, None] - np.einsum("rsk,rk->rs", centres - origin, d)
+            valid = (sdf >= -self.truncation) & (t > 0)
+            sdf = np.clip(sdf[valid], -self.truncation, self.truncation)
+            codes = _pack(keys[valid])
+            # one vote per (ray, voxel): samples half a voxel apart may land twice in one voxel
+            ray = np.broadcast_to(np.arange(len(r))[:, None], valid.shape)[valid]
+            pair = np.unique(np.stack([codes, ray], axis=1), axis=0, return_index=True)[1]
+            codes, sdf = codes[pair], sdf[pair]
+            self._pending.append(_reduce(codes, sdf, np.ones_like(sdf)))
+        if len(self._pending) >= 8:
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        parts = [(self.codes, self.sdf_w, self.weight)] + self._pending
+        self._pending = []
+        self.codes, self.sdf_w, self.weight = _reduce(*(np.concatenate(p) for p in zip(*parts)))
+
+    def mesh(self, block: int = 32, min_weight: float = 1.0,
+             min_component_faces: int = 0) -> trimesh.Trimesh:
+        """Marching cubes (scikit-image) per block of ``block``^3 cells over observed voxels.
+
+        A triangle is kept only when all 8 corners of its cell were observed (weight >=
+        ``min_weight``), so no surface appears at the edge of the observed band.
+        """
+        from skimage.measure import marching_cubes
+
+        self._merge()
+        observed = self.weight >= min_weight
+        codes = self.codes[observed]
+        tsdf = (self.sdf_w[observed] / self.weight[observed]).astype(np.float32)
+        keys = _unpack(codes)
+        blocks = np.unique(np.floor_divide(keys, block), axis=0)
+        grid = np.stack(np.meshgrid(*[np.arange(block + 1)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+        vertices, faces, count = [], [], 0
+        for b in blocks:
+            base = b * block
+            gcodes = _pack(grid + base)
+            pos = np.searchsorted(codes, gcodes)
+            pos = np.minimum(pos, len(codes) - 1)
+            hit = codes[pos] == gcodes
+            values = np.where(hit, tsdf[pos], self.truncation).reshape((block + 1,) * 3)
+            seen = hit.reshape((block + 1,) * 3)
+            if values.min() > 0 or values.max() < 0:
+                continue
+            cell_ok = np.ones((block,) * 3, dtype=bool)
+            for dx in (0, 1):
+                for dy in (0, 1):
+                    for dz in (0, 1):
+                        cell_ok &= seen[dx:dx + block, dy:dy + block, dz:dz + block]
+            if not cell_ok.any():
+                continue
+            try:
+                v, f, _, _ = marching_cubes(values, level=0.0)
+            except (ValueError, RuntimeError):
+                continue
+            cell = np.clip(np.floor(v[f].mean(axis=1)).astype(np.int64), 0, block - 1)
+            f = f[cell_ok[cell[:, 0], cell[:, 1], cell[:, 2]]]
+            if len(f) == 0:
+                continue
+            used, f = np.unique(f, return_inverse=True)
+            vertices.append((v[used] + base + 0.5) * self.voxel)  # grid point i is voxel centre i
+            faces.append(f.reshape(-1, 3) + count)
+            count += len(used)
+        if not faces:
+            return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
+        mesh = trimesh.Trimesh(np.vstack(vertices), np.vstack(faces), process=False)
+        mesh.merge_vertices()
+        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.remove_unreferenced_vertices()
+        if min_component_faces > 0 and len(mesh.faces):
+            labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
+            sizes = np.bincount(labels)
+            mesh.update_faces(sizes[labels] >= min_component_faces)
+            mesh.remove_unreferenced_vertices()
+        return mesh
+
+
+def world_scans(sim_dir: Path, frames: int | None = None):
+    """(points in the world frame, sensor origin) of each scan, with ground-truth poses."""
+    from hessianforge_ros.datasets.kitti import KittiSequence
+    seq = KittiSequence(sim_dir)
+    count = len(seq) if frames is None else min(frames, len(seq))
+    for i in range(count):
+        frame = seq[i]
+        pose = frame.pose
+        yield frame.points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3], pose[:3, 3].copy()
+
+
+def run_tsdf(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dict]:
+    voxel = cfg.mesher.resolution
+    tsdf = RayTSDF(voxel, truncation=3.0 * voxel, min_range=cfg.sampling.min_range,
+                   max_range=cfg.sampling.max_range)
+    for points, origin in world_scans(sim_dir):
+        tsdf.integrate(points, origin)
+    mesh = tsdf.mesh(block=cfg.mesher.block_cells, min_component_faces=cfg.mesher.min_component_faces)
+    info = {"voxel_m": voxel, "truncation_m": 3.0 * voxel, "voxels": int(len(tsdf.codes)),
+            "note": "ray-based projective TSDF in numpy (Open3D is not in the project's requirements)"}
+    return mesh, info
+
+
+def run_poisson(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dict]:
+    import open3d as o3d  # only reached when the import works
+    pts, normals = [], []
+    for points, origin in world_scans(sim_dir):
+        pts.append(points)
+        normals.append(origin[None, :] - points)  # orient normals towards the sensor
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack(pts)))
+    cloud = cloud.voxel_down_sample(cfg.mesher.resolution / 2)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * cfg.mesher.resolution, max_nn=30))
+    sensor_dirs = np.vstack(normals)
+    tree = cKDTree(np.vstack(pts))
+    _, idx = tree.query(np.asarray(cloud.points), k=1)
+    n = np.asarray(cloud.normals)
+    flip = np.einsum("ij,ij->i", n, sensor_dirs[idx]) < 0
+    n[flip] *= -1
+    cloud.normals = o3d.utility.Vector3dVector(n)
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=11)
+    density = np.asarray(density)
+    mesh.remove_vertices_by_mask(density < np.quantile(density, 0.05))
+    out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=False)
+    return out, {"depth": 11, "density_quantile_removed": 0.05}
+
+
+# ---------------------------------------------------------------------------------------------
+# Learned rows
+
+
+def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.Trimesh, dict]:
+    from hessianforge_ros.tools import map as map_tool
+    sets, refine = LEARNED[name]
+    sets = (CPU_SMALL if args.cpu_small else []) + sets + ["refine.enabled=" + ("true" if refine else "false")]
+    argv = [str(sim_dir), "--poses", "gt", "--out", str(row_dir), "--params", str(args.params)]
+    if args.steps is not None:
+        argv += ["--steps", str(args.steps)]
+    for item in sets:
+        argv += ["--set", item]
+    if not refine:
+        argv.append("--no-refine")
+    rc = map_tool.main(argv)
+    if rc != 0:
+        raise RuntimeError(f"map exited with code {rc}")
+    run = json.loads((row_dir / "run.json").read_text())
+    mesh = metrics.load_mesh(row_dir / "mesh.ply")
+    return mesh, {"map_args": argv[1:], "timing": run.get("timing"), "steps": run.get("steps"),
+                  "octree_mb": run.get("octree_mb")}
+
+
+def crop_mesh(mesh: trimesh.Trimesh, region) -> trimesh.Trimesh:
+    """The faces of ``mesh`` with a vertex inside ``region`` (the metrics crop the points exactly)."""
+    inside = region.contains(np.asarray(mesh.vertices))
+    keep = inside[np.asarray(mesh.faces)].any(axis=1)
+    out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[keep], process=False)
+    out.remove_unreferenced_vertices()
+    return out
+
+
+def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
+                   batch: int = 2_000_000) -> np.ndarray:
+    """Points sampled uniformly by area on the GT, kept inside ``region``.
+
+    The density is 1.5 points per ``spacing``^2 (the metrics' down-sampling voxel), over the whole
+    GT; sampling runs in batches so that only the points inside the region are held.
+    """
+    total = int(math.ceil(1.5 * gt.area / spacing**2))
+    kept, done, k = [], 0, 0
+    while done < total:
+        n = min(batch, total - done)
+        pts = metrics.sample_mesh(gt, n, seed=seed + 1000 * k)
+        kept.append(pts[region.contains(pts)])
+        done += n
+        k += 1
+    return np.vstack(kept)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reporting
+
+
+COLUMNS = [("accuracy_cm", "Acc. (cm)", 2), ("completeness_cm", "Comp. (cm)", 2),
+           ("chamfer_l1_m", "Chamfer-L1 (m)", 4), ("precision", "Prec. (%)", 1),
+           ("recall", "Rec. (%)", 1), ("f_score", "F (%)", 1),
+           ("smoothness", "Smooth. (1/m)", 3), ("time_s", "Time (s)", 1),
+           ("peak_mb", "Peak mem (MB)", 0)]
+
+
+def _fmt(value, digits):
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    return f"{value:.{digits}f}"
+
+
+def table(rows: list[dict]) -> str:
+    head = "| # | Method | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    sep = "|---|---|" + "---:|" * len(COLUMNS)
+    lines = [head, sep]
+    for r in rows:
+        if r.get("skipped"):
+            lines.append(f"| {r['index']} | {r['label']} | " + " | ".join("skipped" for _ in COLUMNS) + " |")
+            continue
+        lines.append(f"| {r['index']} | {r['label']} | "
+                     + " | ".join(_fmt(r.get(key), d) for key, _, d in COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def comparisons(rows: dict[str, dict]) -> list[dict]:
+    out = []
+    done = [n for n in ABLATION if n in rows and not rows[n].get("skipped")]
+    for prev, cur in zip(done, done[1:]):
+        a, b = rows[prev]["chamfer_l1_m"], rows[cur]["chamfer_l1_m"]
+        out.append({"what": f"{ROWS[cur]} vs {ROWS[prev]}: Chamfer-L1", "before": a, "after": b,
+                    "improved": bool(b < a)})
+    if "refine" in rows and "tsdf" in rows and not rows["tsdf"].get("skipped"):
+        a, b = rows["tsdf"]["f_score"], rows["refine"]["f_score"]
+        out.append({"what": "full method vs TSDF: F-score", "before": a, "after": b,
+                    "improved": bool(b > a)})
+    return out
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return _json_safe(value.item())
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Main
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder")
+    p.add_argument("--frames", type=int, default=100, help="scans of the simulated street")
+    p.add_argument("--seed", type=int, default=0, help="street and noise seed")
+    p.add_argument("--noise", type=float, default=0.02, help="range noise std (m)")
+    p.add_argument("--beams", type=int, default=64, help="LiDAR beams")
+    p.add_argument("--columns", type=int, default=2048, help="firings per revolution")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps per scan (default: params)")
+    p.add_argument("--params", type=Path, default=Path("params/default.yaml"), help="params YAML")
+    p.add_argument("--cpu-small", action="store_true",
+                   help="narrow MLPs, few rays and small batches (quick checks on a CPU): "
+                        + " ".join(CPU_SMALL))
+    p.add_argument("--rows", nargs="+", default=ORDER, metavar="ROW",
+                   help=f"subset of rows, by name or number 1-6: {' '.join(ORDER)}")
+    p.add_argument("--eval-samples", type=int, default=1_000_000,
+                   help="points sampled on each mesh and on the ground truth for the metrics")
+    return p.parse_args(argv)
+
+
+def _select_rows(items) -> list[str]:
+    chosen = set()
+    for item in items:
+        for part in str(item).split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if part.isdigit() and 1 <= int(part) <= len(ORDER):
+                chosen.add(ORDER[int(part) - 1])
+            elif part in ROWS:
+                chosen.add(part)
+            else:
+                raise SystemExit(f"--rows: unknown row {part!r}; choose from {ORDER} or 1-{len(ORDER)}")
+    return [n for n in ORDER if n in chosen]
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    names = _select_rows(args.rows)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    sim_dir = out / "sim"
+    t_start = time.perf_counter()
+    t0 = time.perf_counter()
+    simulated = simulate(sim_dir, args)
+    sim_s = time.perf_counter() - t0
+
+    overrides = {}
+    if args.cpu_small:
+        import yaml
+        overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in CPU_SMALL)}
+    cfg = load_config(args.params, overrides=overrides)
+    gt = metrics.load_mesh(sim_dir / "gt_mesh.ply")
+    print("TSDF row: ray-based projective TSDF written with numpy on the LiDAR rays "
+          "(Open3D is not in the project's requirements)")
+
+    meshes: dict[str, trimesh.Trimesh] = {}
+    rows: dict[str, dict] = {}
+    for name in names:
+        row = {"name": name, "label": ROWS[name], "index": ORDER.index(name) + 1}
+        rows[name] = row
+        row_dir = out / "rows" / name
+        if name == "poisson":
+            try:
+                import open3d  # noqa: F401
+            except ImportError as exc:
+                row.update(skipped=True, reason=f"open3d cannot be imported ({exc}); not installed "
+                                                  "because it is not in the project's requirements")
+                print(f"row {name}: skipped: {row['reason']}")
+                continue
+        print(f"\n=== row {row['index']}: {row['label']} ===", flush=True)
+        t0 = time.perf_counter()
+        with PeakRSS() as mem:
+            if name in LEARNED:
+                mesh, info = run_learned(name, sim_dir, row_dir, args)
+            elif name == "tsdf":
+                mesh, info = run_tsdf(sim_dir, cfg, row_dir)
+            else:
+                mesh, info = run_poisson(sim_dir, cfg, row_dir)
+        row["time_s"] = time.perf_counter() - t0
+        row["peak_mb"] = mem.peak_mb
+        row["info"] = info
+        row["faces"] = int(len(mesh.faces))
+        if name not in LEARNED:
+            atomic.export_mesh(mesh, row_dir / "mesh.ply")
+        if len(mesh.faces) == 0:
+            row.update(skipped=True, reason="empty mesh")
+            print(f"row {name}: empty mesh")
+            continue
+        meshes[name] = mesh
+        print(f"row {name}: {len(mesh.faces)} faces, {row['time_s']:.1f} s, peak {mem.peak_mb:.0f} MB",
+              flush=True)
+
+    if not meshes:
+        print("no mesh to evaluate", file=sys.stderr)
+        return 1
+
+    # common region over the predictions (about 4 samples per 0.25 m voxel face)
+    t0 = time.perf_counter()
+    samples = {n: metrics.sample_mesh(m, int(min(max(300_000, 64 * m.area), 5_000_000)), seed=0)
+               for n, m in meshes.items()}
+    region = metrics.common_region(list(samples.values()))
+    print(f"\ncommon region: {len(region.codes)} voxels of {region.voxel} m "
+          f"(~{len(region.codes) * region.voxel**2:.0f} m^2 of surface)")
+    ecfg = metrics.EvalConfig(threshold=0.1, samples=args.eval_samples, gt_samples=args.eval_samples)
+    gt_points = region_samples(gt, region, ecfg.down_sample, seed=ecfg.seed + 1)
+    print(f"ground truth: {len(gt_points)} points sampled inside the region", flush=True)
+    gt_tree = cKDTree(gt_points)
+    panels = []
+    for name, mesh in meshes.items():
+        row = rows[name]
+        cropped = crop_mesh(mesh, region)
+        n_samples = max(args.eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
+        mcfg = metrics.EvalConfig(threshold=ecfg.threshold, samples=n_samples,
+                                  gt_samples=ecfg.gt_samples, seed=ecfg.seed)
+        try:
+            m = metrics.evaluate_mesh(cropped, gt_points, mcfg, region=region)
+        except ValueError as exc:
+            row.update(skipped=True, reason=f"evaluation failed: {exc}")
+            print(f"row {name}: {row['reason']}")
+            continue
+        row.update(m.to_dict())
+        row["eval_samples"] = n_samples
+        verts = np.asarray(mesh.vertices)
+        flat = metrics.flat_region_mask(verts, gt) & region.contains(verts)
+        row["smoothness"] = metrics.mean_abs_curvature(mesh, flat)
+        row["flat_vertices"] = int(flat.sum())
+        pts = samples[name][region.contains(samples[name])]
+        err, _ = gt_tree.query(pts, k=1, workers=-1)
+        panels.append((row["label"], pts, err))
+    eval_s = time.perf_counter() - t0
+
+    ordered = [rows[n] for n in names]
+    text = table(ordered)
+    comps = comparisons({n: r for n, r in rows.items() if not r.get("skipped")})
+    lines = []
+    for c in comps:
+        verdict = "improved" if c["improved"] else "did NOT improve"
+        lines.append(f"- {c['what']}: {_fmt(c['before'], 4)} -> {_fmt(c['after'], 4)}: {verdict}")
+    skipped = [f"- row {r['index']} ({r['label']}) skipped: {r['reason']}" for r in ordered if r.get("skipped")]
+    total_s = time.perf_counter() - t_start
+
+    print("\n" + text)
+    print("\n".join(lines))
+    for s in skipped:
+        print(s)
+    print(f"\nsimulation {sim_s:.1f} s ({'new' if simulated else 'kept'}), evaluation {eval_s:.1f} s, "
+          f"total {total_s:.1f} s")
+
+    settings = {"frames": args.frames, "seed": args.seed, "noise_m": args.noise, "beams": args.beams,
+                "columns": args.columns, "steps_per_scan": args.steps, "params": str(args.params),
+                "cpu_small": args.cpu_small, "cpu_small_overrides": CPU_SMALL if args.cpu_small else [],
+                "mesher_resolution_m": cfg.mesher.resolution, "eval": ecfg.to_dict(),
+                "common_region_voxel_m": region.voxel, "common_region_voxels": int(len(region.codes))}
+    md = ["# Reconstruction quality on a simulated street", "",
+          f"Street seed {args.seed}, {args.frames} scans ({args.beams} beams x {args.columns} columns), "
+          f"{100 * args.noise:.0f} cm range noise, ground-truth poses, params `{args.params}`"
+          + (", `--cpu-small`" if args.cpu_small else "")
+          + (f", {args.steps} steps per scan" if args.steps is not None else "") + ".",
+          "", "Metrics against the ground-truth mesh inside the region every prediction covers "
+          f"({len(region.codes)} voxels of {region.voxel} m); F-score threshold {ecfg.threshold} m. "
+          "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
+          "(lower is smoother). Time: wall time of the row in this process; peak memory: peak "
+          "resident memory of the process during the row (includes what earlier rows left "
+          "allocated).", "",
+          "Row 5 is a ray-based projective TSDF written with numpy on the LiDAR rays at the "
+          f"mesher's voxel size ({cfg.mesher.resolution} m, truncation 3 voxels), meshed with "
+          "scikit-image marching cubes, because Open3D is not in the project's requirements.", "",
+          text, "", *lines, *skipped, "",
+          f"Simulation {sim_s:.1f} s, evaluation {eval_s:.1f} s, total {total_s:.1f} s.", ""]
+    result = {"settings": settings, "rows": [_json_safe(r) for r in ordered],
+              "comparisons": _json_safe(comps),
+              "timing": {"simulation_s": sim_s, "evaluation_s": eval_s, "total_s": total_s}}
+    atomic.write_text(out / "quality.md", "\n".join(md))
+    atomic.write_text(out / "quality.json", json.dumps(_json_safe(result), indent=2) + "\n")
+    if panels:
+        metrics.render_meshes_side_by_side(panels, out / "quality.png", max_error=0.1,
+                                           title="distance to ground truth (common region)")
+    print(f"wrote {out / 'quality.md'}, {out / 'quality.json'}" + (f", {out / 'quality.png'}" if panels else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
