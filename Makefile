@@ -34,7 +34,8 @@ $(STAMP): requirements.txt
 	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -r requirements.txt
+	@echo "installing the pinned requirements into $(VENV) (log: $(VENV)/pip.log)"
+	$(VENV)/bin/python -m pip install -r requirements.txt > $(VENV)/pip.log 2>&1 || { tail -n 40 $(VENV)/pip.log; exit 1; }
 	touch $(STAMP)
 
 venv: $(STAMP)

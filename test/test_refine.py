@@ -133,7 +133,7 @@ def test_plane_boundary_slides_and_interior_flattens():
     noisy = vertices.copy()
     noisy[:, 2] = np.random.default_rng(2).normal(0.0, 0.01, len(vertices))
     faces_before = faces.copy()
-    refined, info = refine_mesh(noisy, faces, RefineConfig())
+    refined, info = refine_mesh(noisy, faces, RefineConfig(iterations=10))
     assert np.array_equal(faces, faces_before) and refined.shape == noisy.shape
     on_x = np.isclose(np.abs(vertices[:, 0]), 1.0)
     on_y = np.isclose(np.abs(vertices[:, 1]), 1.0)
@@ -155,7 +155,7 @@ def test_curved_rim_does_not_shrink():
     cap = trimesh.Trimesh(vertices, faces[vertices[faces].mean(axis=1)[:, 2] < 0.3], process=False)
     cap.remove_unreferenced_vertices()
     vertices, faces = np.array(cap.vertices), np.array(cap.faces)
-    refined, info = refine_mesh(vertices, faces, RefineConfig())
+    refined, info = refine_mesh(vertices, faces, RefineConfig(iterations=10))
     rim = np.unique(cap.edges[trimesh.grouping.group_rows(cap.edges_sorted, require_count=1)])
     radius_change = (np.linalg.norm(refined[rim, :2], axis=1)
                      - np.linalg.norm(vertices[rim, :2], axis=1))
@@ -234,11 +234,11 @@ def test_noisy_cube_flattens_and_keeps_its_edges():
         cos = np.clip((n[pairs[:, 0]] * n[pairs[:, 1]]).sum(axis=1), -1.0, 1.0)
         return np.degrees(np.arccos(cos))
 
-    refined, info = refine_mesh(noisy, faces, RefineConfig(feature_preserving=True))
+    refined, info = refine_mesh(noisy, faces, RefineConfig(iterations=10, feature_preserving=True))
     assert off_plane(refined) < 0.35 * off_plane(noisy)
     angles = dihedral(refined)
     assert angles.mean() > 80.0 and np.percentile(angles, 10) > 80.0
     assert info["fixed_vertices"] == 8 and info["sliding_vertices"] == 12 * 15
     # without the feature rule the same smoothing rounds the edges off
-    rounded, _ = refine_mesh(noisy, faces, RefineConfig(feature_preserving=False))
+    rounded, _ = refine_mesh(noisy, faces, RefineConfig(iterations=10, feature_preserving=False))
     assert dihedral(rounded).mean() < 60.0
