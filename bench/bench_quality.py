@@ -29,6 +29,7 @@ OUT/quality.png (meshes side by side, coloured by their distance to the ground t
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -504,6 +505,8 @@ def main(argv=None) -> int:
                 print(f"row {name}: skipped: {row['reason']}")
                 continue
         print(f"\n=== row {row['index']}: {row['label']} ===", flush=True)
+        gc.collect()
+        row["rss_start_mb"] = PeakRSS.current_mb()
         t0 = time.perf_counter()
         with PeakRSS() as mem:
             if name in LEARNED:
@@ -523,7 +526,8 @@ def main(argv=None) -> int:
             print(f"row {name}: empty mesh")
             continue
         meshes[name] = mesh
-        print(f"row {name}: {len(mesh.faces)} faces, {row['time_s']:.1f} s, peak {mem.peak_mb:.0f} MB",
+        print(f"row {name}: {len(mesh.faces)} faces, {row['time_s']:.1f} s, peak {mem.peak_mb:.0f} MB "
+              f"(process held {row['rss_start_mb']:.0f} MB when the row started)",
               flush=True)
 
     if not meshes:
@@ -597,7 +601,7 @@ def main(argv=None) -> int:
           "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
           "(lower is smoother). Time: wall time of the row in this process; peak memory: peak "
           "resident memory of the process during the row (includes what earlier rows left "
-          "allocated).", "",
+          "allocated; quality.json has the resident memory at each row's start as rss_start_mb).", "",
           "Row 5 is a ray-based projective TSDF written with numpy on the LiDAR rays at the "
           f"mesher's voxel size ({cfg.mesher.resolution} m, truncation 3 voxels), meshed with "
           "scikit-image marching cubes, because Open3D is not in the project's requirements.", "",
