@@ -1,0 +1,332 @@
+"""Blocked marching cubes: chunking invariance, masking to observed space, accuracy, orientation,
+local updates, small-component removal, empty maps, and a trained field end to end.
+
+Most tests replace the decoder by the exact SDF of the analytic scene (``scenes``), so the mesher is
+checked on its own: the octree is allocated from scans as the trainer does, only the values differ.
+The scene is moved by a small offset that is not a multiple of the grid step, so no surface passes
+exactly through grid samples (zero values there make marching cubes' triangles degenerate).
+"""
+import numpy as np
+import pytest
+import scipy.sparse
+import scipy.sparse.csgraph
+import torch
+
+import scenes
+from hessianforge_ros.config import config_from_flat
+from hessianforge_ros.field import NeuralSDF
+from hessianforge_ros.mesher import Mesher
+from hessianforge_ros.sampling import SURFACE, sample_scan
+from hessianforge_ros.trainer import Trainer
+from test_training import TRAJECTORY, small_config
+
+SHIFT = np.array([0.013, 0.017, 0.011])  # scene offset (m), off the 0.1 m grid
+ORIGINS = [np.array([x, -1.0, 1.5]) + SHIFT for x in (-4.0, 0.0, 4.0)]
+RES = 0.1
+
+
+def true_sdf(points: np.ndarray) -> np.ndarray:
+    """Exact distance to the shifted analytic scene (m), positive in free space."""
+    return scenes.sdf(np.asarray(points, dtype=np.float64) - SHIFT)
+
+
+class ExactField(NeuralSDF):
+    """A NeuralSDF whose values come from a function instead of the decoder (octree kept)."""
+
+    def __init__(self, cfg, fn=true_sdf):
+        super().__init__(cfg.octree, cfg.decoder)
+        self.fn = fn
+        self.offset = 0.0  # added to every value (m): a "changed" field for update tests
+
+    def forward(self, points):
+        values = self.fn(points.detach().cpu().numpy()) + self.offset
+        return torch.as_tensor(values, dtype=torch.float32), self.octree.inside(points)
+
+
+def mesher_config(**overrides):
+    values = {"mesher.resolution": RES, "mesher.block_cells": 16}
+    values.update(overrides)
+    return config_from_flat(values)
+
+
+def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0):
+    """Grow the octree over the surface samples of exact scans, as ``Trainer.add_scan`` does."""
+    gen = torch.Generator().manual_seed(0)
+    for origin in origins:
+        _, exact = scenes.scan(origin - SHIFT, max_range=max_range, x_limit=x_limit,
+                               beams=16, columns=180)
+        hits = torch.from_numpy((exact + SHIFT).astype(np.float32))
+        samples = sample_scan(hits, torch.tensor(origin, dtype=torch.float32), cfg.sampling, gen)
+        field.octree.allocate(samples.points[samples.kind == SURFACE])
+    return field
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small tensor operations run faster on one thread, above all on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def scene_field():
+    cfg = mesher_config()
+    return allocate_from_scans(ExactField(cfg), cfg)
+
+
+@pytest.fixture(scope="module")
+def scene_mesh(scene_field):
+    return Mesher(mesher_config().mesher).full_mesh(scene_field)
+
+
+def canonical_faces(mesh) -> np.ndarray:
+    """Faces as rows of 9 vertex coordinates, each rotated to start at its smallest vertex (winding
+    kept) and rounded, then sorted: equal for meshes with the same triangles in any order."""
+    tri = np.round(mesh.vertices[mesh.faces] / RES * 1e4).astype(np.int64)  # (F,3,3)
+    keys = tri @ np.array([1, 1 << 20, 1 << 40], dtype=np.int64)  # one sortable key per vertex
+    start = np.argmin(keys, axis=1)
+    order = (start[:, None] + np.arange(3)[None, :]) % 3
+    tri = np.take_along_axis(tri, order[:, :, None], axis=1).reshape(-1, 9)
+    return tri[np.lexsort(tri.T[::-1])]
+
+
+def same_mesh(a, b) -> bool:
+    return len(a.faces) == len(b.faces) and np.array_equal(canonical_faces(a), canonical_faces(b))
+
+
+def within_allocated_leaves(field, vertices: np.ndarray, eps: float = 1e-5) -> np.ndarray:
+    """(V,) bool: the vertex lies in the closed box of some allocated leaf."""
+    w = field.octree.leaf_size
+    g = vertices / w
+    found = np.zeros(len(vertices), dtype=bool)
+    for corner in range(8):
+        side = np.array([(corner >> a) & 1 for a in range(3)]) * 2 - 1
+        leaf = np.floor(g + side * eps)
+        centers = torch.from_numpy(((leaf + 0.5) * w).astype(np.float32))
+        found |= field.octree.inside(centers).numpy()
+    return found
+
+
+def components(mesh) -> np.ndarray:
+    """Connected components of faces sharing a vertex -> (F,) labels."""
+    f = mesh.faces
+    rows = np.repeat(np.arange(len(f)), 3)
+    incidence = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, f.ravel())),
+                                        shape=(len(f), len(mesh.vertices))).tocsr()
+    _, labels = scipy.sparse.csgraph.connected_components(incidence @ incidence.T, directed=False)
+    return labels
+
+
+# ---------------------------------------------------------------------------- (a) chunking
+def test_mesh_does_not_depend_on_the_query_chunk(scene_field):
+    tiny = Mesher(mesher_config(**{"mesher.chunk_points": 1000}).mesher)
+    huge = Mesher(mesher_config(**{"mesher.chunk_points": 10**9}).mesher)
+    blocks = tiny.blocks(scene_field)
+    grid_points = len(blocks) * (tiny.cells + 1) ** 3
+    assert grid_points > 100 * 1000  # many query chunks (and one block per group) for ``tiny``
+    a, b = tiny.full_mesh(scene_field), huge.full_mesh(scene_field)
+    assert len(a.faces) > 1000
+    assert np.array_equal(a.vertices, b.vertices)
+    assert np.array_equal(a.faces, b.faces)
+
+
+# ---------------------------------------------------------------------------- (b) masking
+def test_no_surface_where_the_scans_never_looked():
+    cfg = mesher_config()
+    mesher = Mesher(cfg.mesher)
+    seen = allocate_from_scans(ExactField(cfg), cfg, x_limit=(-50.0, 0.0))
+    mesh = mesher.full_mesh(seen)
+    assert len(mesh.faces) > 1000
+    w = seen.octree.leaf_size
+    leaf_hi = float((seen.octree.leaf_coords()[:, 0].max() + 1) * w)
+    # hits stop at x = SHIFT[0]; surface samples reach 3 sigma (0.3 m) past them along the rays
+    assert leaf_hi <= SHIFT[0] + 0.3 + w + 1e-6
+    assert mesh.vertices[:, 0].max() <= leaf_hi + 1e-6
+    assert mesh.vertices[:, 0].max() <= 2 * w + 1e-6
+    assert within_allocated_leaves(seen, mesh.vertices).all()
+    # the same field with the whole scene seen does have the box (x in [3, 5]) and more
+    full = mesher.full_mesh(allocate_from_scans(ExactField(cfg), cfg))
+    assert (full.vertices[:, 0] > 3.0).sum() > 100
+
+
+def test_every_vertex_lies_in_an_allocated_leaf(scene_field, scene_mesh):
+    assert len(scene_mesh.vertices) > 1000
+    assert within_allocated_leaves(scene_field, scene_mesh.vertices).all()
+
+
+def test_unobserved_holes_stay_open():
+    """A square hole in the allocated ground sheet is not bridged, though the SDF is valid there."""
+    cfg = mesher_config()
+    field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
+    w = field.octree.leaf_size
+    u = (np.arange(-15, 15) + 0.5) * w  # leaf centres, x and y in [-3, 3]
+    x, y = np.meshgrid(u, u, indexing="ij")
+    hole = (np.abs(x) < 1.0) & (np.abs(y) < 1.0)  # the leaves of [-1, 1]^2 stay unallocated
+    pts = np.stack([x[~hole], y[~hole]], -1)
+    for z in (-0.5 * w, 0.5 * w):
+        field.octree.allocate(torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32)))
+    mesh = Mesher(cfg.mesher).full_mesh(field)
+    assert len(mesh.faces) > 1000
+    v = mesh.vertices
+    assert not ((np.abs(v[:, 0]) < 0.99) & (np.abs(v[:, 1]) < 0.99)).any()
+
+
+# ---------------------------------------------------------------------------- (c) accuracy
+def test_vertices_lie_on_the_true_surface(scene_mesh):
+    v = scene_mesh.vertices
+    assert len(v) > 1000
+    err = np.abs(true_sdf(v))
+    # away from the box (whose creases with the ground linear interpolation rounds off) ...
+    q = np.abs(v - (scenes.BOX_CENTER + SHIFT)) - scenes.BOX_HALF
+    off_box = np.linalg.norm(np.maximum(q, 0.0), axis=1) > 2 * RES
+    assert off_box.mean() > 0.5
+    assert err[off_box].max() < RES / 10
+    # ... and everywhere, creases included
+    assert err.max() < RES / 4
+    # the sphere and the ground are both there, not just one of them
+    on_sphere = np.abs(np.linalg.norm(v - (scenes.SPHERE_CENTER + SHIFT), axis=1) - scenes.SPHERE_RADIUS)
+    assert (on_sphere < RES / 10).sum() > 100
+    assert (np.abs(v[:, 2] - SHIFT[2]) < RES / 10).sum() > 1000
+
+
+def test_normals_point_into_free_space(scene_mesh):
+    c, n = scene_mesh.triangles_center, scene_mesh.face_normals
+    to_sphere = c - (scenes.SPHERE_CENTER + SHIFT)
+    r = np.linalg.norm(to_sphere, axis=1)
+    sphere = np.abs(r - scenes.SPHERE_RADIUS) < 0.02
+    assert sphere.sum() > 100
+    assert ((n[sphere] * to_sphere[sphere]).sum(axis=1) / r[sphere] > 0.9).all()
+    ground = (np.abs(c[:, 2] - SHIFT[2]) < 0.02) & (true_sdf(c + [0, 0, 0.3]) > 0.25)
+    assert ground.sum() > 1000
+    assert (n[ground, 2] > 0.99).all()
+    # everywhere (box included): the SDF grows along the normal
+    step = RES / 4
+    grows = true_sdf(c + step * n) > true_sdf(c - step * n)
+    assert grows.mean() > 0.995
+
+
+# ---------------------------------------------------------------------------- (d) local update
+def test_update_remeshes_only_near_the_center(scene_field):
+    cfg = mesher_config(**{"mesher.local_radius": 2.0})
+    mesher = Mesher(cfg.mesher)
+    first = mesher.full_mesh(scene_field)
+    before = dict(mesher.cache)
+    center = ORIGINS[0]
+    lo, hi = center - 2.0, center + 2.0
+    near = {k for k in before if mesher._in_box(k, lo, hi)}
+    far = set(before) - near
+    assert near and len(far) > len(near)
+
+    again = mesher.update(scene_field, center)
+    assert all(mesher.cache[k] is before[k] for k in far)
+    assert all(mesher.cache[k] is not before[k] for k in near if k in mesher.cache)
+    assert same_mesh(again, first)
+    assert same_mesh(mesher.full_mesh(scene_field), again)
+
+    # a changed field: only the blocks near the center follow it, until the next full mesh
+    scene_field.offset = -0.03  # the surface moves 3 cm into free space
+    try:
+        mesher.cache = dict(before)
+        moved = mesher.update(scene_field, center)
+        assert all(mesher.cache[k] is before[k] for k in far)
+        remeshed = [k for k in near if k in mesher.cache]
+        assert remeshed
+        for k in remeshed:
+            assert np.abs(true_sdf(mesher.cache[k][0]) - 0.03).max() < RES / 10
+        assert not same_mesh(moved, first)
+        assert not same_mesh(mesher.full_mesh(scene_field), moved)
+    finally:
+        scene_field.offset = 0.0
+
+
+def test_update_adds_newly_allocated_blocks():
+    cfg = mesher_config(**{"mesher.local_radius": 3.0})
+    field = ExactField(cfg)
+    allocate_from_scans(field, cfg, origins=ORIGINS[:1], max_range=5.0)
+    mesher = Mesher(cfg.mesher)
+    mesher.full_mesh(field)
+    known = set(mesher.cache)
+    allocate_from_scans(field, cfg, origins=ORIGINS[2:], max_range=5.0)
+    mesh = mesher.update(field, ORIGINS[2])
+    assert set(mesher.cache) - known  # blocks around the new origin were meshed
+    assert known <= set(mesher.cache)  # and the old ones kept
+    assert (mesh.vertices[:, 0] > 3.0).sum() > 100 and (mesh.vertices[:, 0] < -3.0).sum() > 100
+
+
+# ---------------------------------------------------------------------------- (e) small parts
+def test_small_components_are_dropped():
+    center = np.array([0.513, 0.517, 0.9])
+    radius = 0.1
+
+    def plane_and_pebble(p):
+        return np.minimum(p[:, 2] - 0.011, np.linalg.norm(p - center, axis=1) - radius)
+
+    cfg = mesher_config(**{"mesher.min_component_faces": 0})
+    field = ExactField(cfg, fn=plane_and_pebble)
+    u = np.arange(-2.0, 2.0, 0.05)
+    x, y, z = np.meshgrid(u, u, np.arange(-0.2, 1.3, 0.05), indexing="ij")
+    field.octree.allocate(torch.from_numpy(np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)))
+
+    def mesh_with(threshold):
+        return Mesher(mesher_config(**{"mesher.min_component_faces": threshold}).mesher).full_mesh(field)
+
+    everything = mesh_with(0)
+    labels = components(everything)
+    sizes = np.bincount(labels)
+    assert len(sizes) == 2
+    pebble_label = labels[np.argmax(everything.triangles_center[:, 2])]
+    pebble = int(sizes[pebble_label])
+    ground = int(sizes.sum() - pebble)
+    assert 0 < pebble < 50 < ground
+
+    def has_pebble(mesh):
+        return bool((mesh.vertices[:, 2] > 0.5).any())
+
+    kept = mesh_with(pebble)  # a component of exactly min_component_faces faces stays
+    assert has_pebble(kept) and len(kept.faces) == pebble + ground
+    dropped = mesh_with(pebble + 1)
+    assert not has_pebble(dropped) and len(dropped.faces) == ground
+    default = Mesher(config_from_flat({"mesher.resolution": RES}).mesher)  # 50 faces
+    assert not has_pebble(default.full_mesh(field))
+    assert len(mesh_with(ground + 1).faces) == 0
+
+
+# ---------------------------------------------------------------------------- (f) empty
+def test_empty_field_gives_an_empty_mesh():
+    cfg = mesher_config()
+    mesher = Mesher(cfg.mesher)
+    field = NeuralSDF(cfg.octree, cfg.decoder)
+    assert mesher.blocks(field).shape == (0, 3)
+    for mesh in (mesher.full_mesh(field), mesher.update(field, [0.0, 0.0, 0.0])):
+        assert mesh.vertices.shape == (0, 3) and mesh.faces.shape == (0, 3)
+    assert mesher.cache == {}
+
+
+def test_field_without_a_zero_crossing_gives_an_empty_mesh():
+    cfg = mesher_config()
+    for value in (0.5, -0.5):
+        field = ExactField(cfg, fn=lambda p, value=value: np.full(len(p), value))
+        field.octree.allocate(torch.rand(2000, 3) * 4.0)
+        mesh = Mesher(cfg.mesher).full_mesh(field)
+        assert len(mesh.vertices) == 0 and len(mesh.faces) == 0
+
+
+# ---------------------------------------------------------------------------- (g) trained field
+def test_trained_field_meshes_near_the_true_surface():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.batch_size": 1024,
+                                 "trainer.torch_threads": 1}))
+    rng = np.random.default_rng(0)
+    for origin in TRAJECTORY[1:3]:
+        noisy, _ = scenes.scan(origin, noise=0.02, rng=rng, max_range=8.0, beams=16, columns=180)
+        tr.train_scan(noisy, origin)
+    for _ in range(40):
+        tr.step()
+    mesh = Mesher(tr.cfg.mesher).full_mesh(tr.snapshot())
+    assert len(mesh.faces) > 1000
+    err = np.abs(scenes.sdf(mesh.vertices))
+    print(f"trained mesh: {len(mesh.faces)} faces, mean |sdf| {err.mean() * 100:.2f} cm, "
+          f"median {np.median(err) * 100:.2f} cm")
+    assert err.mean() < 0.05
+    assert within_allocated_leaves(tr.field, mesh.vertices).all()
