@@ -1,0 +1,460 @@
+"""The ``mapper`` node: its queue and training thread in-process, then the installed executable
+end to end over DDS (loopback only, a random domain per run).
+
+The end-to-end test drives a simulated 32-beam LiDAR down a short street, publishes the scans in
+the sensor frame (with per-point times and motion distortion) mixed with malformed clouds, and
+checks the odometry, the mesh markers, the save_mesh service against the street's ground truth,
+and a clean SIGINT shutdown that leaves mesh.ply and poses.txt behind.
+"""
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hessianforge_ros.node import ScanQueue, Throttle, TrainingWorker
+
+REPO = Path(__file__).resolve().parent.parent
+INSTALL = REPO / "install" / "hessianforge_ros"
+PACKAGE = "hessianforge_ros"
+EXECUTABLES = ("mapper", "simulate", "convert", "replay", "map", "evaluate")
+STATUS = re.compile(r"status: scans (\d+) received, (\d+) trained, (\d+) dropped, (\d+) malformed, "
+                    r"(\d+) failed, (\d+) queued")
+
+# CPU-small mapping settings, so that the end-to-end test takes about a minute on 2 shared cores
+# (the biharmonic term would make every step about 5 times dearer; the engine tests cover it).
+SMALL_SETTINGS = {
+    "loss.hessian_mode": "off",
+    "decoder.hidden_dim": 32,
+    "trainer.batch_size": 2048,
+    "trainer.steps_per_scan": 5,
+    "sampling.rays_per_scan": 4000,
+    "mesher.resolution": 0.2,
+    "odometry.max_range": 50.0,
+    "node.queue_size": 16,
+    "node.mesh_period": 2.0,
+    "node.status_period": 1.0,
+}
+SCANS = 12
+PUBLISH_PERIOD = 0.2  # s (5 Hz)
+
+
+# ---------------------------------------------------------------------------------- in-process
+
+
+def test_queue_drops_the_oldest_scan_when_full():
+    queue = ScanQueue(2)
+    assert [queue.put(k) for k in range(4)] == [False, False, True, True]
+    assert queue.dropped == 2 and len(queue) == 2
+    assert queue.get() == 2 and queue.get() == 3 and queue.get() is None
+    queue.put(4)
+    queue.close()
+    assert queue.get(timeout=5.0) == 4  # closing keeps what is queued
+    started = time.monotonic()
+    assert queue.get(timeout=5.0) is None and time.monotonic() - started < 1.0
+    with pytest.raises(ValueError):
+        ScanQueue(0)
+
+
+def test_throttle_admits_one_message_per_kind_and_period():
+    now = [0.0]
+    throttle = Throttle(period=5.0, clock=lambda: now[0])
+    assert throttle.admit("malformed") == (True, 0)
+    assert throttle.admit("malformed") == (False, 0)
+    assert throttle.admit("odometry") == (True, 0)  # kinds are independent
+    now[0] = 4.0
+    assert throttle.admit("malformed") == (False, 0)
+    now[0] = 5.5
+    assert throttle.admit("malformed") == (True, 2)  # two held back in between
+
+
+class _FakeTrainer:
+    def __init__(self):
+        self.steps = 0
+
+    def step(self):
+        self.steps += 1
+        time.sleep(0.001)
+        return {"total": 1.0}
+
+
+class _FakeMapper:
+    def __init__(self, fail_on=()):
+        self.trainer = _FakeTrainer()
+        self.integrated = []
+        self.fail_on = fail_on
+
+    def integrate(self, world, origin):
+        if world in self.fail_on:
+            raise RuntimeError(f"bad scan {world}")
+        self.integrated.append(world)
+
+
+def test_training_worker_integrates_in_order_and_bounds_idle_refinement():
+    mapper, queue, errors = _FakeMapper(fail_on=(2,)), ScanQueue(8), []
+    worker = TrainingWorker(mapper, queue, steps_per_scan=3, on_error=errors.append)
+    worker.start()
+    try:
+        for k in range(4):
+            queue.put((k, None))
+        deadline = time.monotonic() + 10.0
+        while worker.idle_steps < 9 and time.monotonic() < deadline:  # 3 good scans x 3 steps
+            time.sleep(0.01)
+        time.sleep(0.1)
+        assert mapper.integrated == [0, 1, 3]
+        assert worker.trained == 3 and worker.failed == 1 and "bad scan 2" in str(errors[0])
+        assert worker.idle_steps == 9 == mapper.trainer.steps  # the budget, then it rests
+        queue.put((5, None))
+        queue.put((6, None))
+    finally:
+        assert worker.finish(timeout=10.0)
+    assert mapper.integrated[-2:] == [5, 6]  # what was queued at shutdown is still integrated
+
+
+# ---------------------------------------------------------------------------------- installed
+
+
+def _site_packages() -> list[str]:
+    return [str(p) for p in sorted((INSTALL / "lib").glob("python3*/site-packages"))]
+
+
+def _ament_prefix_path() -> str:
+    parts = [str(INSTALL), sys.prefix, os.environ.get("AMENT_PREFIX_PATH", "")]
+    return os.pathsep.join(dict.fromkeys(p for p in parts if p))
+
+
+def ros_env(domain_id: int, log_dir: Path) -> dict[str, str]:
+    """Environment of a ROS process: loopback-only Fast DDS on ``domain_id``, the install on the
+    paths that ``source install/setup.bash`` would set."""
+    env = dict(os.environ)
+    python_path = _site_packages() + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env.update({
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "ROS_DOMAIN_ID": str(domain_id),
+        "FASTRTPS_DEFAULT_PROFILES_FILE": str(REPO / "params" / "fastdds.xml"),
+        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
+        "AMENT_PREFIX_PATH": _ament_prefix_path(),
+        "PYTHONPATH": os.pathsep.join(dict.fromkeys(python_path)),
+        "PYTHONUNBUFFERED": "1",
+        "RCUTILS_COLORIZED_OUTPUT": "0",
+        "ROS_LOG_DIR": str(log_dir),
+    })
+    return env
+
+
+@pytest.fixture
+def prefix(monkeypatch) -> Path:
+    """The install prefix of the package, found the way ``ros2 run`` finds it."""
+    if not (INSTALL / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).exists():
+        pytest.skip("install/ is missing: build the package first (make build; make test does it)")
+    from ament_index_python.packages import get_package_prefix
+
+    monkeypatch.setenv("AMENT_PREFIX_PATH", _ament_prefix_path())
+    return Path(get_package_prefix(PACKAGE))
+
+
+def executable(prefix: Path, name: str) -> Path:
+    path = prefix / "lib" / PACKAGE / name
+    assert path.is_file() and os.access(path, os.X_OK), f"{path} is not an installed executable"
+    return path
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("name", EXECUTABLES)
+def test_installed_executable_help(prefix, tmp_path, name):
+    result = subprocess.run([str(executable(prefix, name)), "--help"], capture_output=True,
+                            text=True, timeout=120, env=ros_env(random.randint(1, 100), tmp_path))
+    assert result.returncode == 0, f"{name} --help failed:\n{result.stdout}\n{result.stderr}"
+    assert result.stdout.strip(), f"{name} --help printed nothing"
+    if name == "mapper":
+        assert "--params-file" in result.stdout and "octree.leaf_size = 0.2" in result.stdout
+
+
+def _write_params(path: Path, settings: dict) -> Path:
+    lines = ["/**:", "  ros__parameters:"]
+    for key, value in settings.items():
+        text = ("true" if value else "false") if isinstance(value, bool) else (
+            f'"{value}"' if isinstance(value, str) else repr(value))
+        lines.append(f"    {key}: {text}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.ros
+def test_bad_setting_fails_at_start_naming_the_key(prefix, tmp_path):
+    params = _write_params(tmp_path / "bad.yaml", {"octree.leaf_size": -1.0})
+    result = subprocess.run(
+        [str(executable(prefix, "mapper")), "--ros-args", "--params-file", str(params)],
+        capture_output=True, text=True, timeout=120,
+        env=ros_env(random.randint(1, 100), tmp_path / "log"))
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "octree.leaf_size" in result.stderr and "out of range" in result.stderr
+
+
+# ---------------------------------------------------------------------------------- end to end
+
+
+def _street():
+    """(ground-truth street mesh, trajectory, lidar settings) of a short, object-rich street.
+
+    Poles, trees and parked cars every few metres give KISS-ICP something to hold on to along
+    the road (walls and ground alone leave the motion along the street unobservable).
+    """
+    from hessianforge_ros.datasets.lidar import LidarConfig
+    from hessianforge_ros.datasets.scene import StreetConfig, make_street
+    from hessianforge_ros.tools.simulate import Trajectory
+
+    trajectory = Trajectory(start_x=10.0, speed=4.0)
+    lidar = LidarConfig(beams=32, columns=512, max_range=50.0)
+    travel = trajectory.speed * SCANS / lidar.rate
+    street = StreetConfig(length=2 * trajectory.start_x + travel, seed=1, pole_spacing=(4.0, 8.0),
+                          tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0), building_length=(4.0, 8.0))
+    return make_street(street), trajectory, lidar
+
+
+def _scans(mesh, trajectory, lidar):
+    """Distorted sweeps in the sensor frame: [(scan, T_world_sensor at its start)]."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    from hessianforge_ros.datasets.lidar import scan
+
+    intersector, rng = RayMeshIntersector(mesh), np.random.default_rng(7)
+    out = []
+    for k in range(SCANS):
+        start, end = trajectory.pose(k / lidar.rate), trajectory.pose((k + 1) / lidar.rate)
+        out.append((scan(intersector, start, lidar, rng, pose_end=end), start))
+    return out
+
+
+def _malformed_clouds(good, stamp: float, frame: str) -> list:
+    """Five broken PointCloud2 messages, each a different problem."""
+    from msg_adapters.point_cloud2 import to_point_cloud2
+
+    def copy():
+        return to_point_cloud2(good.points, stamp, frame, times=good.times)
+
+    no_x = copy()
+    no_x.fields = [f for f in no_x.fields if f.name != "x"]
+    short_step = copy()
+    short_step.point_step = 8  # x, y, z alone need 12 bytes
+    short_step.row_step = 8 * short_step.width
+    all_nan = to_point_cloud2(np.full((500, 3), np.nan, np.float32), stamp, frame)
+    empty = to_point_cloud2(np.zeros((0, 3), np.float32), stamp, frame)
+    truncated = copy()
+    truncated.data = bytes(truncated.data)[: len(truncated.data) // 2]
+    return [no_x, short_step, all_nan, empty, truncated]
+
+
+def _status(log: Path):
+    """The counters of the last status line in the log, or None."""
+    found = STATUS.findall(log.read_text(errors="replace")) if log.exists() else []
+    return tuple(int(v) for v in found[-1]) if found else None
+
+
+class MapperRun:
+    """The installed mapper as a subprocess (its log in a file) and an in-process rclpy driver node
+    on the same random domain; everything started is stopped on exit."""
+
+    def __init__(self, prefix: Path, tmp_path: Path, monkeypatch, settings: dict, remap=()):
+        self.domain_id = random.randint(1, 100)
+        self.env = ros_env(self.domain_id, tmp_path / "ros_log")
+        for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID",
+                    "FASTRTPS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION", "ROS_LOG_DIR"):
+            monkeypatch.setenv(key, self.env[key])
+        self.params = _write_params(tmp_path / "params.yaml", settings)
+        self.command = [str(executable(prefix, "mapper")), "--ros-args", "--params-file",
+                        str(self.params), *(a for r in remap for a in ("-r", r))]
+        self.cwd = tmp_path
+        self.log = tmp_path / "mapper.log"
+        self.proc = self.context = self.node = self._log_file = None
+
+    def __enter__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        try:
+            self._log_file = open(self.log, "w")
+            self.proc = subprocess.Popen(self.command, stdout=self._log_file,
+                                         stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd)
+            self.context = rclpy.Context()
+            rclpy.init(context=self.context, domain_id=self.domain_id,
+                       signal_handler_options=SignalHandlerOptions.NO)
+            self.node = rclpy.create_node("mapper_test_driver", context=self.context)
+            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor.add_node(self.node)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        import rclpy
+
+        try:
+            if self.proc is not None and self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(timeout=30)
+        finally:
+            if self.node is not None:
+                self.node.destroy_node()
+            if self.context is not None:
+                rclpy.try_shutdown(context=self.context)
+            if self._log_file is not None:
+                self._log_file.close()
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def spin_until(self, condition, timeout: float, what: str) -> None:
+        """Spin the driver node until ``condition()``; fails when the mapper dies or on timeout."""
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert self.proc.poll() is None, (
+                f"mapper exited ({self.proc.returncode}) while waiting for {what}:\n" + self.text())
+            assert time.monotonic() < deadline, f"timed out waiting for {what}:\n" + self.text()
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def call(self, client, timeout: float = 120.0):
+        from std_srvs.srv import Trigger
+
+        self.spin_until(client.service_is_ready, 90.0, f"the service {client.srv_name}")
+        future = client.call_async(Trigger.Request())
+        self.spin_until(future.done, timeout, f"the answer of {client.srv_name}")
+        return future.result()
+
+    def stop(self, signum: int, timeout: float = 120.0) -> int:
+        """Send ``signum``; the exit status."""
+        assert self.proc.poll() is None, "mapper died early:\n" + self.text()
+        self.proc.send_signal(signum)
+        return self.proc.wait(timeout=timeout)
+
+
+@pytest.mark.ros
+def test_sigterm_before_any_scan_exits_cleanly_and_writes_nothing(prefix, tmp_path, monkeypatch):
+    from std_srvs.srv import Trigger
+
+    out_dir = tmp_path / "out"
+    with MapperRun(prefix, tmp_path, monkeypatch,
+                   {**SMALL_SETTINGS, "node.output_dir": str(out_dir)}) as run:
+        answer = run.call(run.node.create_client(Trigger, "/mapper/save_mesh"))
+        assert not answer.success and "nothing mapped" in answer.message
+        assert run.stop(signal.SIGTERM) == 0, run.text()
+    assert "nothing mapped: no files written" in run.text()
+    assert not (out_dir / "mesh.ply").exists() and not (out_dir / "poses.txt").exists()
+
+
+@pytest.mark.ros
+def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from std_srvs.srv import Trigger
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from hessianforge_ros.metrics import EvalConfig, evaluate_mesh, load_mesh
+    from msg_adapters.point_cloud2 import to_point_cloud2
+    from msg_adapters.poses import pose_to_matrix
+
+    mesh, trajectory, lidar = _street()
+    scans = _scans(mesh, trajectory, lidar)
+    out_dir = tmp_path / "out"
+    settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir)}
+    with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
+        node = run.node
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        publisher = node.create_publisher(PointCloud2, "/sim/points", reliable)
+        odometry, meshes = [], []
+        node.create_subscription(Odometry, "/mapper/odometry", odometry.append,
+                                 QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+        node.create_subscription(MarkerArray, "/mapper/mesh", meshes.append, latched)
+        run.spin_until(lambda: publisher.get_subscription_count() > 0
+                       and len(node.get_publishers_info_by_topic("/mapper/odometry")) > 0,
+                       90.0, "the mapper to subscribe")
+
+        # Good scans at 5 Hz, with the five malformed clouds in between.
+        frame, base = "lidar", 100.0
+        broken = _malformed_clouds(scans[0][0], base, frame)
+        bad_after = {2: 0, 4: 1, 6: 2, 8: 3, 9: 4}  # good scan index -> malformed cloud
+        order = []
+        for k in range(SCANS):
+            order.append(("good", k))
+            if k in bad_after:
+                order.append(("bad", bad_after[k]))
+        assert order[-1] == ("good", SCANS - 1) and order[-3][0] == "bad"
+        for kind, index in order:
+            if kind == "good":
+                sweep, _ = scans[index]
+                msg = to_point_cloud2(sweep.points, base + index / lidar.rate, frame,
+                                      intensity=sweep.intensity, times=sweep.times,
+                                      ring=sweep.ring)
+            else:
+                msg = broken[index]
+            publisher.publish(msg)
+            next_time = time.monotonic() + PUBLISH_PERIOD
+            run.spin_until(lambda: time.monotonic() >= next_time, 10.0, "the next publication")
+
+        def settled():
+            status = _status(run.log)
+            if status is None:
+                return False
+            received, trained, dropped, malformed, failed, queued = status
+            return received == len(order) and trained + dropped + malformed + failed == received
+
+        run.spin_until(settled, 150.0, f"all {len(order)} clouds to be received and processed")
+        received, trained, dropped, malformed, failed, queued = _status(run.log)
+        assert (trained, malformed, failed, dropped) == (SCANS, len(broken), 0, 0), _status(run.log)
+        text = run.text()
+        assert "malformed PointCloud2 skipped" in text and "missing field(s) x" in text
+
+        # Every good scan got a pose, also those after the malformed clouds, and KISS-ICP
+        # followed the motion (about 4.4 m along the street).
+        run.spin_until(lambda: len(odometry) >= SCANS, 30.0, "odometry of every scan")
+        assert len(odometry) == SCANS
+        last = odometry[-1]
+        assert (last.header.stamp.sec, last.header.stamp.nanosec) == (101, 100_000_000)
+        assert last.header.frame_id == "map" and last.child_frame_id == "lidar"
+        truth = np.linalg.inv(scans[0][1]) @ scans[-1][1]
+        estimate = pose_to_matrix(last)
+        assert np.linalg.norm(truth[:3, 3]) > 4.0
+        assert np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) < 0.5, (estimate, truth)
+
+        def has_triangles():
+            return any(m.type == Marker.TRIANGLE_LIST and m.action == Marker.ADD
+                       and len(m.points) >= 3 for array in meshes for m in array.markers)
+
+        run.spin_until(has_triangles, 60.0, "a mesh MarkerArray with triangles")
+
+        # save_mesh: the full map, checked against the street in the odometry frame (the first
+        # scan's sensor frame).
+        answer = run.call(node.create_client(Trigger, "/mapper/save_mesh"))
+        assert answer.success, answer.message
+        saved = Path(answer.message)
+        assert saved == out_dir / "mesh.ply" and saved.is_file()
+        predicted = load_mesh(saved)
+        assert len(predicted.faces) > 100
+        truth_mesh = mesh.copy()
+        truth_mesh.apply_transform(np.linalg.inv(scans[0][1]))
+        metrics = evaluate_mesh(predicted, truth_mesh,
+                                EvalConfig(threshold=0.2, samples=200_000, gt_samples=300_000))
+        assert metrics.precision > 50.0 and metrics.accuracy_cm < 20.0, metrics
+
+        # SIGINT: a clean exit that writes mesh.ply and poses.txt once more.
+        saved.unlink()
+        code = run.stop(signal.SIGINT)
+        text = run.text()
+        assert code == 0, text
+    assert (out_dir / "mesh.ply").is_file() and (out_dir / "poses.txt").is_file(), text
+    poses = np.loadtxt(out_dir / "poses.txt", ndmin=2)
+    assert poses.shape == (SCANS, 12)
+    np.testing.assert_allclose(poses[-1].reshape(3, 4), estimate[:3], atol=1e-6)
