@@ -215,7 +215,9 @@ def test_update_remeshes_only_near_the_center(scene_field):
     before = dict(mesher.cache)
     center = ORIGINS[0]
     lo, hi = center - 2.0, center + 2.0
-    near = {k for k in before if mesher._in_box(k, lo, hi)}
+    size = mesher.block_size
+    near = {k for k in before  # blocks overlapping the box [lo, hi]
+            if np.all((np.array(k) * size <= hi) & ((np.array(k) + 1) * size >= lo))}
     far = set(before) - near
     assert near and len(far) > len(near)
 
