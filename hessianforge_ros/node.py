@@ -160,7 +160,6 @@ class TrainingWorker(threading.Thread):
         self.failed = 0
         self.idle_steps = 0
         self._idle_budget = 0
-        self._busy = threading.Event()
 
     def run(self) -> None:
         while True:
@@ -172,7 +171,6 @@ class TrainingWorker(threading.Thread):
                 if refine_now:
                     self._refine_step()
                 continue
-            self._busy.set()
             try:
                 world, origin = item
                 self.mapper.integrate(world, origin)
@@ -181,8 +179,6 @@ class TrainingWorker(threading.Thread):
             except Exception as exc:  # a bad scan must not end training
                 self.failed += 1
                 self.on_error(exc)
-            finally:
-                self._busy.clear()
 
     def _refine_step(self) -> None:
         try:
@@ -194,10 +190,6 @@ class TrainingWorker(threading.Thread):
         except Exception as exc:
             self._idle_budget = 0
             self.on_error(exc)
-
-    @property
-    def integrating(self) -> bool:
-        return self._busy.is_set()
 
     def finish(self, timeout: float | None = None) -> bool:
         """Integrate what is still queued (no more idle refinement), then stop. True when done."""
@@ -239,7 +231,8 @@ def _make_node_class():
 
     from msg_adapters.mesh_markers import mesh_to_markers
     from msg_adapters.point_cloud2 import CloudError, read_cloud
-    from msg_adapters.poses import append_to_path, matrix_to_odometry, time_to_seconds
+    from msg_adapters.poses import (append_to_path, matrix_to_odometry, seconds_to_time,
+                                     time_to_seconds)
 
     from .mapper import Mapper
 
@@ -269,7 +262,6 @@ def _make_node_class():
                 self.mapper = Mapper(self.cfg)
 
             self.received = self.malformed = self.odometry_failed = 0
-            self.mesh_ticks_skipped = 0
             self.mesh_size = (0, 0)
             self._marker_ids: set[int] = set()
             self._meshed_at_steps = -1
@@ -293,6 +285,9 @@ def _make_node_class():
             self.odometry_pub = self.create_publisher(Odometry, "~/odometry", reliable)
             self.path_pub = self.create_publisher(PathMsg, "~/path", latched)
             self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", latched)
+            if self.path.poses:
+                self.path.header.stamp = self.path.poses[-1].header.stamp
+                self.path_pub.publish(self.path)
             self.create_subscription(PointCloud2, ncfg.input_topic, self._on_cloud,
                                      qos_profile_sensor_data,
                                      callback_group=MutuallyExclusiveCallbackGroup())
@@ -400,12 +395,16 @@ def _make_node_class():
             pose, world = self.mapper.register(cloud.xyz, cloud.times, cloud.stamp)
             if not np.isfinite(pose).all():
                 raise ValueError("the estimated pose is not finite")
-            stamp = Time(sec=msg.header.stamp.sec, nanosec=msg.header.stamp.nanosec)
+            # The pose's time is the one the mapper recorded for it; when that is the header
+            # stamp, it is copied exactly rather than through float seconds.
+            seconds = self.mapper.poses[-1][0]
+            stamp = (Time(sec=msg.header.stamp.sec, nanosec=msg.header.stamp.nanosec)
+                     if seconds == cloud.stamp else seconds_to_time(seconds))
             self._last_stamp = stamp
-            odometry = matrix_to_odometry(pose, cloud.stamp, ncfg.map_frame, ncfg.sensor_frame)
-            odometry.header.stamp = stamp  # exact, not through float seconds
+            odometry = matrix_to_odometry(pose, seconds, ncfg.map_frame, ncfg.sensor_frame)
+            odometry.header.stamp = stamp
             self.odometry_pub.publish(odometry)
-            append_to_path(self.path, pose, cloud.stamp)
+            append_to_path(self.path, pose, seconds)
             self.path.poses[-1].header.stamp = stamp
             self.path.header.stamp = stamp
             self.path_pub.publish(self.path)
@@ -418,8 +417,7 @@ def _make_node_class():
         # ------------------------------------------------------------------ mesh
         def _on_mesh_timer(self) -> None:
             if self._closing or not self._mesh_lock.acquire(blocking=False):
-                self.mesh_ticks_skipped += 1
-                return
+                return  # the previous meshing still runs: skip this tick
             try:
                 self.publish_mesh()
             except Exception as exc:
@@ -577,7 +575,11 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=[NODE_NAME, *argv], signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=[NODE_NAME, *argv], signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:
+        print(f"{NODE_NAME}: cannot start ROS: {exc}", file=sys.stderr)
+        return 1
     logger = rclpy.logging.get_logger(NODE_NAME)
     node = None
     try:

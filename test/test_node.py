@@ -4,10 +4,13 @@ end to end over DDS (loopback only, a random domain per run).
 The end-to-end test drives a simulated 32-beam LiDAR down a short street, publishes the scans in
 the sensor frame (with per-point times and motion distortion) mixed with malformed clouds, and
 checks the odometry, the mesh markers, the save_mesh service against the street's ground truth,
-and a clean SIGINT shutdown that leaves mesh.ply and poses.txt behind.
+save_map, a clean SIGINT shutdown that leaves mesh.ply and poses.txt behind, and continuing from
+the saved checkpoint. Smaller tests: every installed executable answers --help, a bad setting
+stops the node at start naming the key, SIGTERM before any scan exits 0 without writing files.
 """
 from __future__ import annotations
 
+import json
 import os
 import random
 import re
@@ -45,6 +48,7 @@ SMALL_SETTINGS = {
 }
 SCANS = 12
 PUBLISH_PERIOD = 0.2  # s (5 Hz)
+DISCOVERY_SETTLE = 2.0  # s between the first match and the first scan
 
 
 # ---------------------------------------------------------------------------------- in-process
@@ -182,7 +186,7 @@ def _write_params(path: Path, settings: dict) -> Path:
     lines = ["/**:", "  ros__parameters:"]
     for key, value in settings.items():
         text = ("true" if value else "false") if isinstance(value, bool) else (
-            f'"{value}"' if isinstance(value, str) else repr(value))
+            json.dumps(value) if isinstance(value, str) else repr(value))
         lines.append(f"    {key}: {text}")
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -253,6 +257,14 @@ def _malformed_clouds(good, stamp: float, frame: str) -> list:
     return [no_x, short_step, all_nan, empty, truncated]
 
 
+def has_triangles(arrays) -> bool:
+    """Whether any of the MarkerArrays holds a TRIANGLE_LIST marker with a triangle."""
+    from visualization_msgs.msg import Marker
+
+    return any(m.type == Marker.TRIANGLE_LIST and m.action == Marker.ADD and len(m.points) >= 3
+               for array in arrays for m in array.markers)
+
+
 def _status(log: Path):
     """The counters of the last status line in the log, or None."""
     found = STATUS.findall(log.read_text(errors="replace")) if log.exists() else []
@@ -263,17 +275,18 @@ class MapperRun:
     """The installed mapper as a subprocess (its log in a file) and an in-process rclpy driver node
     on the same random domain; everything started is stopped on exit."""
 
-    def __init__(self, prefix: Path, tmp_path: Path, monkeypatch, settings: dict, remap=()):
+    def __init__(self, prefix: Path, tmp_path: Path, monkeypatch, settings: dict, remap=(),
+                 name: str = "mapper"):
         self.domain_id = random.randint(1, 100)
         self.env = ros_env(self.domain_id, tmp_path / "ros_log")
         for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID",
                     "FASTRTPS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION", "ROS_LOG_DIR"):
             monkeypatch.setenv(key, self.env[key])
-        self.params = _write_params(tmp_path / "params.yaml", settings)
+        self.params = _write_params(tmp_path / f"{name}.yaml", settings)
         self.command = [str(executable(prefix, "mapper")), "--ros-args", "--params-file",
                         str(self.params), *(a for r in remap for a in ("-r", r))]
         self.cwd = tmp_path
-        self.log = tmp_path / "mapper.log"
+        self.log = tmp_path / f"{name}.log"
         self.proc = self.context = self.node = self._log_file = None
 
     def __enter__(self):
@@ -314,13 +327,17 @@ class MapperRun:
     def text(self) -> str:
         return self.log.read_text(errors="replace")
 
-    def spin_until(self, condition, timeout: float, what: str) -> None:
-        """Spin the driver node until ``condition()``; fails when the mapper dies or on timeout."""
+    def spin_until(self, condition, timeout: float, what) -> None:
+        """Spin the driver node until ``condition()``; fails when the mapper dies or on timeout.
+        ``what`` (a string, or a function giving one) describes the wait in the failure."""
         deadline = time.monotonic() + timeout
         while not condition():
+            describe = what() if callable(what) else what
             assert self.proc.poll() is None, (
-                f"mapper exited ({self.proc.returncode}) while waiting for {what}:\n" + self.text())
-            assert time.monotonic() < deadline, f"timed out waiting for {what}:\n" + self.text()
+                f"mapper exited ({self.proc.returncode}) while waiting for {describe}:\n"
+                + self.text())
+            assert time.monotonic() < deadline, (
+                f"timed out waiting for {describe}:\n" + self.text())
             self.executor.spin_once(timeout_sec=0.05)
 
     def call(self, client, timeout: float = 120.0):
@@ -358,7 +375,7 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
     from std_srvs.srv import Trigger
-    from visualization_msgs.msg import Marker, MarkerArray
+    from visualization_msgs.msg import MarkerArray
 
     from hessianforge_ros.metrics import EvalConfig, evaluate_mesh, load_mesh
     from msg_adapters.point_cloud2 import to_point_cloud2
@@ -381,6 +398,10 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         run.spin_until(lambda: publisher.get_subscription_count() > 0
                        and len(node.get_publishers_info_by_topic("/mapper/odometry")) > 0,
                        90.0, "the mapper to subscribe")
+        # The subscription is best effort: a sample that arrives before the mapper's side of the
+        # discovery has finished is dropped, so give discovery a moment to complete both ways.
+        settle = time.monotonic() + DISCOVERY_SETTLE
+        run.spin_until(lambda: time.monotonic() >= settle, 10.0, "discovery")
 
         # Good scans at 5 Hz, with the five malformed clouds in between.
         frame, base = "lidar", 100.0
@@ -411,7 +432,9 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
             received, trained, dropped, malformed, failed, queued = status
             return received == len(order) and trained + dropped + malformed + failed == received
 
-        run.spin_until(settled, 150.0, f"all {len(order)} clouds to be received and processed")
+        run.spin_until(settled, 150.0, lambda: (
+            f"all {len(order)} clouds to be received and processed (odometry of the scans "
+            f"{[round(o.header.stamp.sec + o.header.stamp.nanosec * 1e-9 - base, 1) for o in odometry]})"))
         received, trained, dropped, malformed, failed, queued = _status(run.log)
         assert (trained, malformed, failed, dropped) == (SCANS, len(broken), 0, 0), _status(run.log)
         text = run.text()
@@ -429,11 +452,7 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         assert np.linalg.norm(truth[:3, 3]) > 4.0
         assert np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) < 0.5, (estimate, truth)
 
-        def has_triangles():
-            return any(m.type == Marker.TRIANGLE_LIST and m.action == Marker.ADD
-                       and len(m.points) >= 3 for array in meshes for m in array.markers)
-
-        run.spin_until(has_triangles, 60.0, "a mesh MarkerArray with triangles")
+        run.spin_until(lambda: has_triangles(meshes), 60.0, "a mesh MarkerArray with triangles")
 
         # save_mesh: the full map, checked against the street in the odometry frame (the first
         # scan's sensor frame).
@@ -449,6 +468,9 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
                                 EvalConfig(threshold=0.2, samples=200_000, gt_samples=300_000))
         assert metrics.precision > 50.0 and metrics.accuracy_cm < 20.0, metrics
 
+        answer = run.call(node.create_client(Trigger, "/mapper/save_map"))
+        assert answer.success and (out_dir / "map.pt").is_file(), answer.message
+
         # SIGINT: a clean exit that writes mesh.ply and poses.txt once more.
         saved.unlink()
         code = run.stop(signal.SIGINT)
@@ -458,3 +480,19 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     poses = np.loadtxt(out_dir / "poses.txt", ndmin=2)
     assert poses.shape == (SCANS, 12)
     np.testing.assert_allclose(poses[-1].reshape(3, 4), estimate[:3], atol=1e-6)
+
+    # Continuing from the checkpoint: the restored map is meshed and its path republished.
+    settings = {**settings, "node.map_file": str(out_dir / "map.pt"),
+                "node.output_dir": str(tmp_path / "continued")}
+    with MapperRun(prefix, tmp_path, monkeypatch, settings, name="continued") as run:
+        from nav_msgs.msg import Path as PathMsg
+
+        paths, restored = [], []
+        run.node.create_subscription(PathMsg, "/mapper/path", paths.append, latched)
+        run.node.create_subscription(MarkerArray, "/mapper/mesh", restored.append, latched)
+        run.spin_until(lambda: paths and has_triangles(restored), 90.0,
+                       "the restored path and mesh")
+        assert len(paths[-1].poses) == SCANS
+        assert run.stop(signal.SIGTERM) == 0, run.text()
+    assert "continuing the map of" in run.text()
+    assert (tmp_path / "continued" / "mesh.ply").is_file()
