@@ -10,7 +10,7 @@ lib=install/hessianforge_ros/lib/hessianforge_ros
 if [ ! -d "$demo/bag" ]; then
   echo "== simulating the demo street (first run only)"
   rm -rf "$demo"
-  "$lib/simulate" --frames 50 --seed 7 --noise 0.02 --beams 64 --columns 1024 --out "$demo" --bag
+  "$lib/simulate" --frames 50 --seed 7 --noise 0.02 --beams 64 --columns 1024 --distortion --out "$demo" --bag
 fi
 
 mkdir -p "$out"
@@ -29,14 +29,18 @@ wait $node
 trap - EXIT
 tail -n 5 "$out/mapper.log"
 
-echo "== scoring the mesh against the exact ground truth (odometry frame = first scan's sensor frame)"
+echo "== scoring the mesh against the exact ground truth, brought into the odometry frame"
 python - "$demo" "$out" <<'PY'
 import sys, numpy as np, trimesh
 from hessianforge_ros.datasets.kitti import KittiSequence
+from hessianforge_ros.datasets.lidar import pose_at
 demo, out = sys.argv[1:]
+seq = KittiSequence(demo)
+# odometry starts at identity at the first scan's deskew time (the end of its sweep)
+t0 = seq.stamps[0] + float(seq[0].times.max())
+first = pose_at(seq.stamps, seq.poses, t0)
 gt = trimesh.load(f"{demo}/gt_mesh.ply")
-first = KittiSequence(demo)[0].pose          # T_world_lidar0: odometry starts at identity there
-gt.apply_transform(np.linalg.inv(first))     # ground truth into the odometry frame
+gt.apply_transform(np.linalg.inv(first))
 gt.export(f"{out}/gt_in_odometry_frame.ply")
 PY
 "$lib/evaluate" "$out/mesh.ply" "$out/gt_in_odometry_frame.ply" --threshold 0.1 --plot "$out/mesh_error.png" | tee "$out/metrics.json"

@@ -175,6 +175,8 @@ def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
         return value
     if typ == "str":
+        if value is False and meta["choices"] and "off" in meta["choices"]:
+            value = "off"  # YAML 1.1 reads an unquoted `off` as false
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
         if meta["choices"] and value not in meta["choices"]:

@@ -44,15 +44,19 @@ class Mapper:
                  pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pose a scan: KISS-ICP unless a known ``pose`` (4,4) T_world_lidar is given.
 
-        Args: points (N,3) sensor frame (m); times (N,) per-point s or None; stamp (s).
+        Args: points (N,3) sensor frame (m); times (N,) per-point s relative to stamp, or None;
+        stamp (s). A given pose refers to the stamp; an odometry pose to the time KISS-ICP deskewed
+        to (the end of the sweep), which is what ``poses`` records.
         Returns: pose (4,4) and the scan's (deskewed) points in the world frame (M,3).
         """
+        pose_time = float(stamp)
         if pose is None:
             if self.odometry is None:
                 raise ValueError("this mapper has no odometry: give each scan a pose")
-            pose, points = self.odometry.register(points, times)
+            pose, points, offset = self.odometry.register(points, times)
+            pose_time += offset
         pose = np.asarray(pose, dtype=np.float64)
-        self.poses.append((float(stamp), pose))
+        self.poses.append((pose_time, pose))
         return pose, transform(pose, np.asarray(points, dtype=np.float64)).astype(np.float32)
 
     def integrate(self, world_points: np.ndarray, origin: np.ndarray, steps: int | None = None) -> dict:

@@ -20,18 +20,22 @@ class Odometry:
         self.cfg = cfg
         self.icp = KissICP(kiss)
 
-    def register(self, points: np.ndarray, times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def register(self, points: np.ndarray, times: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, float]:
         """Register one scan.
 
-        Args: points (N,3) sensor frame (m); times (N,) per-point seconds (any offset) or None.
-        Returns: pose (4,4) T_world_lidar, and the range-filtered, deskewed points (M,3) in the sensor
-        frame (KISS-ICP deskews to the scan's reference time, the one the pose refers to).
+        Args: points (N,3) sensor frame (m); times (N,) per-point seconds relative to the scan stamp,
+        or None.
+        Returns: pose (4,4) T_world_lidar; the range-filtered, deskewed points (M,3) in the sensor
+        frame; and the time (s, relative to the stamp) the pose and points refer to. KISS-ICP deskews
+        to the end of the sweep, so that is max(times) when deskewing, else 0.
         """
         pts = np.ascontiguousarray(points, dtype=np.float64)
         if times is not None and self.cfg.deskew and len(times) and np.ptp(times) > 0:
             t = np.asarray(times, dtype=np.float64)
             stamps = (t - t.min()) / np.ptp(t)  # KISS-ICP expects the sweep normalised to [0, 1]
+            reference = float(t.max())
         else:
-            stamps = np.array([], dtype=np.float64)
+            stamps, reference = np.array([], dtype=np.float64), 0.0
         frame, _ = self.icp.register_frame(pts, stamps)
-        return self.icp.last_pose.copy(), np.asarray(frame)
+        return self.icp.last_pose.copy(), np.asarray(frame), reference

@@ -152,7 +152,8 @@ def test_simulate_writes_a_kitti_sequence(tmp_path):
         assert (out / name).is_file(), name
     seq = KittiSequence(out)
     assert len(seq) == 3 and all(f.times is not None and len(f.points) > 1000 for f in seq)
-    np.testing.assert_allclose(np.diff(seq.poses[:, 0, 3]), 0.8, atol=1e-9)  # 8 m/s at 10 Hz
+    travelled = [simulate.Trajectory().distance(k / 10.0) for k in range(3)]  # pulling away at 10 Hz
+    np.testing.assert_allclose(np.diff(seq.poses[:, 0, 3]), np.diff(travelled), atol=1e-6)
     assert np.all(seq[2].times < 0.1) and seq[2].intensity.max() <= 1.0
     scene = json.loads((out / "scene.json").read_text())
     assert scene["seed"] == 5 and scene["lidar"]["beams"] == 16 and scene["distortion"] is True

@@ -131,3 +131,14 @@ def scan(mesh_intersector, pose_start: np.ndarray, lidar_cfg: LidarConfig, rng: 
         ring=ring.astype(np.uint16),
         column=column.astype(np.uint16),
     )
+
+
+def pose_at(stamps: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray:
+    """The (4, 4) pose at time ``t`` (s) of a trajectory (M,) stamps, (M, 4, 4) poses, interpolated
+    between its neighbours (clamped to the ends)."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    k = int(np.clip(np.searchsorted(stamps, t) - 1, 0, max(len(stamps) - 2, 0)))
+    if len(stamps) < 2:
+        return np.asarray(poses[0], dtype=np.float64)
+    frac = float(np.clip((t - stamps[k]) / (stamps[k + 1] - stamps[k]), 0.0, 1.0))
+    return sweep_poses(poses[k], poses[k + 1], np.array([frac]))[0]

@@ -32,20 +32,22 @@ class StreetConfig:
     road_width: float = 10.0  # curb to curb
     sidewalk_width: float = 4.0  # curb to the building line
     curb_height: float = 0.15  # sidewalk height above the road
-    building_length: Range = (8.0, 25.0)  # footprint along the street
+    # Short buildings, dense poles, trees and cars: long uniform facades leave scan matching
+    # unconstrained along the road (KISS-ICP then under-estimates the motion).
+    building_length: Range = (4.0, 10.0)  # footprint along the street
     building_depth: Range = (8.0, 16.0)  # footprint across the street
     building_height: Range = (6.0, 24.0)
     building_gap: Range = (0.5, 6.0)  # between neighbouring buildings
     building_setback: Range = (0.5, 2.5)  # behind the building line
-    pole_spacing: Range = (15.0, 30.0)
+    pole_spacing: Range = (4.0, 10.0)
     pole_height: Range = (5.0, 8.0)
     pole_radius: float = 0.12
-    tree_spacing: Range = (8.0, 20.0)
+    tree_spacing: Range = (4.0, 10.0)
     trunk_height: Range = (1.8, 3.0)
     trunk_radius: Range = (0.12, 0.25)
     crown_radius: Range = (1.2, 1.9)
     car_length: Range = (3.8, 4.8)
-    car_gap: Range = (1.0, 20.0)  # bumper to bumper between parked cars
+    car_gap: Range = (0.5, 4.0)  # bumper to bumper between parked cars
     seed: int = 0
 
     def __post_init__(self):

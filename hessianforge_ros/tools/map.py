@@ -2,8 +2,9 @@
 
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
 DIR/run.json (timings, peak memory, settings). With ``--poses odometry`` the scans are posed by
-KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame is anchored
-at the first ground-truth pose so the mesh lands in the dataset's world frame (for evaluation).
+KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame (the first
+scan's pose) is anchored to the ground truth interpolated at that pose's time, so mesh and poses land
+in the dataset's world frame (for evaluation).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from tqdm import tqdm
 
 from .. import atomic
 from ..config import ConfigError, describe, load_config, to_flat
+from ..datasets.lidar import pose_at
 
 
 @dataclass
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
                         bag_scans(args.sequence, args.topic, args.gt_topic, args.start, args.frames))
         mapper = Mapper(cfg, use_odometry=args.poses == "odometry")
         t0 = time.perf_counter()
-        anchor, n = None, 0
+        gt_track, n = [], 0
         timing = {"odometry_s": 0.0, "training_s": 0.0}
         for scan in tqdm(scans, total=total, desc="map", unit="scan"):
             pose = None
@@ -129,11 +131,8 @@ def main(argv=None) -> int:
                 pose = scan.gt_pose
             t1 = time.perf_counter()
             pose, world = mapper.register(scan.points, scan.times, scan.stamp, pose)
-            if args.poses == "odometry" and scan.gt_pose is not None:
-                anchor = scan.gt_pose if anchor is None else anchor
-                pose = anchor @ pose
-                mapper.poses[-1] = (scan.stamp, pose)
-                world = (world @ anchor[:3, :3].T + anchor[:3, 3]).astype(np.float32)
+            if scan.gt_pose is not None:
+                gt_track.append((scan.stamp, scan.gt_pose))
             t2 = time.perf_counter()
             mapper.integrate(world, pose[:3, 3], args.steps)
             timing["odometry_s"] += t2 - t1
@@ -145,6 +144,11 @@ def main(argv=None) -> int:
             mapper.trainer.step()
         t3 = time.perf_counter()
         mesh = mapper.full_mesh(refine=False)
+        if args.poses == "odometry" and len(gt_track) == n:
+            stamps, poses = zip(*gt_track)
+            anchor = pose_at(np.array(stamps), np.stack(poses), mapper.poses[0][0])
+            mesh.apply_transform(anchor)
+            mapper.poses = [(s, anchor @ p) for s, p in mapper.poses]
         timing["meshing_s"] = time.perf_counter() - t3
         t4 = time.perf_counter()
         mesh = mapper.refine(mesh)

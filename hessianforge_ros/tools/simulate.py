@@ -35,27 +35,37 @@ from hessianforge_ros.datasets.scene import StreetConfig, make_street
 
 @dataclass
 class Trajectory:
-    """The sensor path: along +x at ``speed`` with a gentle lateral sway and small yaw changes.
+    """The sensor path: along +x, pulling away from rest to ``speed`` over ``ramp`` seconds, with a
+    gentle lateral sway and small yaw changes (as a car drives; also what odometry expects: a sensor
+    that starts at full speed gives KISS-ICP a first undeskewed scan to match against).
 
     Lengths in metres, times in seconds, angles in radians.
     """
 
     start_x: float = 20.0
-    speed: float = 8.0  # m/s
+    speed: float = 8.0  # m/s once up to speed
+    ramp: float = 1.5  # s of constant acceleration from rest
     height: float = 1.73  # sensor above the road
     sway_amplitude: float = 0.4  # lateral offset from y = 0
-    sway_period: float = 6.0
+    sway_wavelength: float = 48.0  # m of travel per sway period
     yaw_amplitude: float = 0.02  # on top of the path heading
     yaw_period: float = 4.3
 
+    def distance(self, t: float) -> float:
+        """Metres travelled after ``t`` seconds."""
+        if t < self.ramp:
+            return 0.5 * self.speed / self.ramp * t * t
+        return self.speed * (t - 0.5 * self.ramp)
+
     def pose(self, t: float) -> np.ndarray:
         """T_world_sensor (4, 4) at time ``t`` (s) since the start."""
-        phase = 2.0 * np.pi * t / self.sway_period
-        lateral_velocity = self.sway_amplitude * 2.0 * np.pi / self.sway_period * np.cos(phase)
-        yaw = np.arctan2(lateral_velocity, self.speed) + self.yaw_amplitude * np.sin(2.0 * np.pi * t / self.yaw_period)
+        d = self.distance(t)
+        k = 2.0 * np.pi / self.sway_wavelength
+        heading = np.arctan(self.sway_amplitude * k * np.cos(k * d))
+        yaw = heading + self.yaw_amplitude * np.sin(2.0 * np.pi * t / self.yaw_period)
         pose = np.eye(4)
         pose[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
-        pose[:3, 3] = [self.start_x + self.speed * t, self.sway_amplitude * np.sin(phase), self.height]
+        pose[:3, 3] = [self.start_x + d, self.sway_amplitude * np.sin(k * d), self.height]
         return pose
 
 
