@@ -21,7 +21,7 @@ node=$!
 trap 'kill -INT $node 2>/dev/null || true' EXIT
 
 echo "== replaying $demo/bag into it"
-"$lib/replay" "$demo/bag" --topics /points --rate 0.5 --wait-for-subscribers --wait-timeout 60
+"$lib/replay" "$demo/bag" --topics /points --rate 0.1 --wait-for-subscribers --wait-timeout 60
 sleep 5  # let training take the last queued scans
 echo "== stopping the node: it saves the mesh and poses on shutdown"
 kill -INT $node
@@ -29,7 +29,7 @@ wait $node
 trap - EXIT
 tail -n 5 "$out/mapper.log"
 
-echo "== scoring the mesh against the exact ground truth, brought into the odometry frame"
+echo "== scoring the mesh against the exact ground truth near the path, in the odometry frame"
 python - "$demo" "$out" <<'PY'
 import sys, numpy as np, trimesh
 from hessianforge_ros.datasets.kitti import KittiSequence
@@ -40,6 +40,11 @@ seq = KittiSequence(demo)
 t0 = seq.stamps[0] + float(seq[0].times.max())
 first = pose_at(seq.stamps, seq.poses, t0)
 gt = trimesh.load(f"{demo}/gt_mesh.ply")
+# score the part of the street the sensor saw well: ground truth within 20 m of the driven path
+path = seq.poses[:, :2, 3]
+near = np.min(np.linalg.norm(gt.triangles_center[:, None, :2] - path[None], axis=2), axis=1) < 20.0
+gt.update_faces(near)
+gt.remove_unreferenced_vertices()
 gt.apply_transform(np.linalg.inv(first))
 gt.export(f"{out}/gt_in_odometry_frame.ply")
 PY

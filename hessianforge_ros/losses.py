@@ -80,6 +80,15 @@ def stencil_inside(inside: Callable[[torch.Tensor], torch.Tensor], x: torch.Tens
     return inside(pts).reshape(7, -1).all(dim=0)
 
 
+def stencil_in_one_cell(x: torch.Tensor, cell: float, h: float) -> torch.Tensor:
+    """(N,) bool: x's stencil (step h) stays inside one grid cell of edge ``cell`` (and so inside one
+    cell of every coarser, aligned level). There the field is smooth and the finite difference
+    converges to the true biharmonic; across cell faces trilinear features make lap u jump, and the
+    difference quotient jump/h^2 would dominate the energy (minimised by flattening the whole field)."""
+    frac = torch.remainder(x.detach() / cell, 1.0) * cell
+    return ((frac > h) & (frac < cell - h)).all(dim=-1)
+
+
 def hessian_energy(field: Field, x: torch.Tensor, mode: str, h: float) -> torch.Tensor:
     """mean (lap^2 u)^2 over the points x (N,3): the L2 Hessian energy as a biharmonic residual."""
     return (biharmonic(field, x, mode, h) ** 2).mean()

@@ -20,7 +20,8 @@ import torch
 from .config import MapperConfig
 from .device import pick_device
 from .field import NeuralSDF
-from .losses import bce_loss, eikonal_loss, gradient, hessian_energy, stencil_inside
+from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_in_one_cell,
+                     stencil_inside)
 from .replay import ReplayBuffer
 from .sampling import SURFACE, Samples, sample_scan
 
@@ -111,9 +112,12 @@ class Trainer:
         if need_grad and near.any():
             terms["eikonal"] = lc.eikonal_weight * eikonal_loss(gradient(sdf, x)[near])
         if lc.hessian_mode != "off" and lc.hessian_weight > 0:
-            cand = torch.nonzero(near & (batch.kind == SURFACE)).flatten()[: lc.hessian_samples]
-            xs = batch.points[cand]
-            xs = xs[stencil_inside(self.field.octree.inside, xs, lc.fd_step)]
+            xs = batch.points[near & (batch.kind == SURFACE)]
+            if lc.fd_within_cell:
+                xs = xs[stencil_in_one_cell(xs, self.field.octree.leaf_size, lc.fd_step)]
+            else:
+                xs = xs[stencil_inside(self.field.octree.inside, xs, lc.fd_step)]
+            xs = xs[: lc.hessian_samples]
             if xs.shape[0]:
                 terms["hessian"] = lc.hessian_weight * hessian_energy(
                     self.field.sdf, xs, lc.hessian_mode, lc.fd_step)

@@ -8,10 +8,10 @@
       rays_per_scan: 8000
       max_range: 40.0
     loss:
-      hessian_samples: 128
+      hessian_samples: 64
     trainer:
-      steps_per_scan: 15
-      batch_size: 4096
+      steps_per_scan: 8
+      batch_size: 2048
       torch_threads: 1
     mesher:
       resolution: 0.1
