@@ -44,6 +44,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from .atomic import atomic_path
+
 Reference = trimesh.Trimesh | np.ndarray
 """A ground truth: a triangle mesh, or an ``(N, 3)`` point cloud in metres."""
 
@@ -703,11 +705,5 @@ def render_meshes_side_by_side(panels: Sequence[tuple[str, np.ndarray, np.ndarra
     if title:
         fig.suptitle(title)
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as temporary:
         fig.savefig(temporary, format="png")
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)

@@ -1,5 +1,4 @@
 """Procedural street, simulated LiDAR and the simulate command."""
-import importlib.util
 import json
 
 import numpy as np
@@ -168,7 +167,7 @@ def test_simulate_help_and_bag_flag(tmp_path, capsys):
         simulate.main(["--help"])
     assert exit_info.value.code == 0
     assert "--distortion" in capsys.readouterr().out
-    if importlib.util.find_spec("hessianforge_ros.datasets.rosbag") is not None:
-        pytest.skip("the bag writer exists; its own tests cover --bag")
-    assert simulate.main(["--frames", "1", "--out", str(tmp_path / "bag"), "--bag"]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    out = tmp_path / "seq"
+    argv = ["--frames", "2", "--beams", "8", "--columns", "64", "--out", str(out), "--bag"]
+    assert simulate.main(argv) == 0
+    assert (out / "bag" / "metadata.yaml").is_file()

@@ -14,12 +14,13 @@ first scan. Without ``calib.txt`` the poses are taken as LiDAR poses.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
+
+from ..atomic import write_bytes
 
 DEFAULT_SCAN_PERIOD = 0.1  # s between stamps when times.txt is missing
 
@@ -92,13 +93,6 @@ def read_calib_tr(path: str | Path) -> np.ndarray:
     raise KittiFormatError(f"{path}: no 'Tr:' line (the velodyne -> camera 0 transform)")
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary name next to ``path``, then rename it over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _format_rows(matrices: np.ndarray) -> bytes:
     """(M, 4, 4) -> text lines of the 12 values of the top 3x4 block (shortest exact float64 text)."""
     lines = (" ".join(repr(float(v)) for v in m[:3, :].ravel()) for m in matrices)
@@ -110,7 +104,7 @@ def write_poses_kitti(path: str | Path, poses: np.ndarray) -> None:
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
         raise ValueError(f"{path}: poses must have shape (M, 4, 4), got {poses.shape}")
-    _atomic_write(Path(path), _format_rows(poses))
+    write_bytes(Path(path), _format_rows(poses))
 
 
 class KittiSequence:
@@ -232,13 +226,13 @@ def write_kitti_sequence(out_dir: str | Path, frames: Iterable[Frame], calib_tr:
             has_times, has_pose = frame.times is not None, frame.pose is not None
         if (frame.times is not None) != has_times or (frame.pose is not None) != has_pose:
             raise ValueError(f"frame {number}: all frames or none must carry times, and the same for poses")
-        _atomic_write(velodyne / name, np.column_stack([points, intensity]).tobytes())
+        write_bytes(velodyne / name, np.column_stack([points, intensity]).tobytes())
         if has_times:
             times = np.asarray(frame.times, dtype=np.float32)
             if times.shape != (len(points),):
                 raise ValueError(f"frame {number}: times must have shape ({len(points)},), got {times.shape}")
             times_dir.mkdir(exist_ok=True)
-            _atomic_write(times_dir / name, times.tobytes())
+            write_bytes(times_dir / name, times.tobytes())
             written.add(times_dir / name)
         if has_pose:
             poses.append(np.asarray(frame.pose, dtype=np.float64))
@@ -252,8 +246,8 @@ def write_kitti_sequence(out_dir: str | Path, frames: Iterable[Frame], calib_tr:
             stale.unlink()
     if times_dir.is_dir() and not any(times_dir.iterdir()):
         times_dir.rmdir()
-    _atomic_write(out_dir / "times.txt", "".join(f"{s!r}\n" for s in stamps).encode())
-    _atomic_write(out_dir / "calib.txt", _calib_text(calib_tr))
+    write_bytes(out_dir / "times.txt", "".join(f"{s!r}\n" for s in stamps).encode())
+    write_bytes(out_dir / "calib.txt", _calib_text(calib_tr))
     poses_file = out_dir / "poses.txt"
     if has_pose:
         write_poses_kitti(poses_file, calib_tr @ np.stack(poses) @ np.linalg.inv(calib_tr))

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
+from hessianforge_ros.atomic import export_mesh, write_text
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
 from hessianforge_ros.datasets.lidar import LidarConfig, scan
 from hessianforge_ros.datasets.scene import StreetConfig, make_street
@@ -81,12 +81,6 @@ def _frames(mesh, trajectory: Trajectory, lidar_cfg: LidarConfig, count: int, di
                     stamp=k / lidar_cfg.rate, pose=start, index=k)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="simulate",
@@ -118,16 +112,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames < 1 or args.speed < 0:
         parser.error(f"--frames must be >= 1 and --speed >= 0, got {args.frames} and {args.speed}")
-    write_bag = None
-    if args.bag:
-        try:
-            from hessianforge_ros.datasets.rosbag import write_bag
-        except ModuleNotFoundError as error:
-            if error.name != "hessianforge_ros.datasets.rosbag":
-                raise
-            print("simulate: --bag: bag writing is not available yet "
-                  "(hessianforge_ros.datasets.rosbag is missing)", file=sys.stderr)
-            return 2
     try:
         lidar_cfg = LidarConfig(beams=args.beams, columns=args.columns, range_noise=args.noise,
                                 dropout=args.dropout, max_range=args.max_range)
@@ -144,9 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = _frames(mesh, trajectory, lidar_cfg, args.frames, args.distortion, rng)
     write_kitti_sequence(out_dir, tqdm(frames, total=args.frames, desc="simulate", unit="scan"))
 
-    tmp = out_dir / f".gt_mesh.ply.tmp{os.getpid()}"
-    mesh.export(tmp, file_type="ply")
-    os.replace(tmp, out_dir / "gt_mesh.ply")
+    export_mesh(mesh, out_dir / "gt_mesh.ply")
     scene = {
         "seed": args.seed,
         "frames": args.frames,
@@ -155,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         "lidar": dataclasses.asdict(lidar_cfg),
         "trajectory": dataclasses.asdict(trajectory),
     }
-    _atomic_write_text(out_dir / "scene.json", json.dumps(scene, indent=2) + "\n")
-    if write_bag is not None:
+    write_text(out_dir / "scene.json", json.dumps(scene, indent=2) + "\n")
+    if args.bag:
+        from hessianforge_ros.datasets.rosbag import write_bag
         write_bag(out_dir)
     print(f"simulate: wrote {args.frames} scans, gt_mesh.ply ({len(mesh.faces)} faces) and scene.json to {out_dir}")
     return 0
