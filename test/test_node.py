@@ -216,7 +216,7 @@ def _street():
     from hessianforge_ros.datasets.scene import StreetConfig, make_street
     from hessianforge_ros.tools.simulate import Trajectory
 
-    trajectory = Trajectory(start_x=10.0, speed=4.0)
+    trajectory = Trajectory(start_x=10.0, speed=4.0, ramp=0.0)
     lidar = LidarConfig(beams=32, columns=512, max_range=50.0)
     travel = trajectory.speed * SCANS / lidar.rate
     street = StreetConfig(length=2 * trajectory.start_x + travel, seed=1, pole_spacing=(4.0, 8.0),
@@ -445,9 +445,13 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         run.spin_until(lambda: len(odometry) >= SCANS, 30.0, "odometry of every scan")
         assert len(odometry) == SCANS
         last = odometry[-1]
-        assert (last.header.stamp.sec, last.header.stamp.nanosec) == (101, 100_000_000)
+        # KISS-ICP deskews to the end of the sweep: the pose is stamped with that time
+        end_of_sweep = 101.1 + float(scans[-1][0].times.max())
+        assert abs(last.header.stamp.sec + last.header.stamp.nanosec * 1e-9 - end_of_sweep) < 1e-6
         assert last.header.frame_id == "map" and last.child_frame_id == "lidar"
-        truth = np.linalg.inv(scans[0][1]) @ scans[-1][1]
+        # odometry frame = the first scan's end-of-sweep pose; the last pose is also end-of-sweep
+        sweep_end = [trajectory.pose(k / lidar.rate + float(scans[k][0].times.max())) for k in (0, SCANS - 1)]
+        truth = np.linalg.inv(sweep_end[0]) @ sweep_end[1]
         estimate = pose_to_matrix(last)
         assert np.linalg.norm(truth[:3, 3]) > 4.0
         assert np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) < 0.5, (estimate, truth)
@@ -463,7 +467,7 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         predicted = load_mesh(saved)
         assert len(predicted.faces) > 100
         truth_mesh = mesh.copy()
-        truth_mesh.apply_transform(np.linalg.inv(scans[0][1]))
+        truth_mesh.apply_transform(np.linalg.inv(sweep_end[0]))
         metrics = evaluate_mesh(predicted, truth_mesh,
                                 EvalConfig(threshold=0.2, samples=200_000, gt_samples=300_000))
         assert metrics.precision > 50.0 and metrics.accuracy_cm < 20.0, metrics
