@@ -107,6 +107,6 @@ def test_vcycle_output_depends_on_every_level():
     effect = []
     for level in range(3):
         g = f.clone(); g[:, level] += 0.1
-        effect.append(float((dec(g) - base).abs().mean()))
+        effect.append(float((dec(g) - base).abs().mean().detach()))
     # coarse levels reach the output through more MLPs: their influence must not vanish at init
     assert min(effect[1:]) > 0.05 * effect[0], effect
