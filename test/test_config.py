@@ -1,0 +1,71 @@
+"""Typed settings: defaults, params-YAML layouts, and errors that name the key."""
+from pathlib import Path
+
+import pytest
+
+from hessianforge_ros.config import (ConfigError, MapperConfig, config_from_flat, describe, load_config,
+                                     to_flat)
+
+PARAMS = Path(__file__).resolve().parents[1] / "params"
+
+
+def write(tmp_path, text):
+    path = tmp_path / "p.yaml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in PARAMS.glob("*.yaml")))
+def test_shipped_params_files_load(name):
+    assert isinstance(load_config(PARAMS / name), MapperConfig)
+
+
+def test_defaults_round_trip_through_flat_names():
+    cfg = MapperConfig()
+    assert config_from_flat(to_flat(cfg)) == cfg
+    assert "octree.leaf_size" in describe()
+
+
+def test_nested_and_dotted_keys_with_wildcard_then_node_entry(tmp_path):
+    path = write(tmp_path, """
+/**:
+  ros__parameters:
+    octree: {leaf_size: 0.3}
+    trainer.steps_per_scan: 7
+mapper:
+  ros__parameters:
+    octree: {levels: 2}
+    trainer.steps_per_scan: 9
+""")
+    cfg = load_config(path)
+    assert (cfg.octree.leaf_size, cfg.octree.levels, cfg.trainer.steps_per_scan) == (0.3, 2, 9)
+
+
+def test_yaml_quirks_are_read_as_meant(tmp_path):
+    cfg = load_config(write(tmp_path, "/**:\n  ros__parameters:\n    loss: {hessian_mode: off, hessian_weight: 1e-5}\n"))
+    assert cfg.loss.hessian_mode == "off" and cfg.loss.hessian_weight == 1e-5
+
+
+@pytest.mark.parametrize("body,message", [
+    ("octree: {leaf_sise: 0.2}", "octree.leaf_sise: unknown key"),
+    ("octre: {leaf_size: 0.2}", "octre.leaf_size: unknown section"),
+    ("octree: {leaf_size: -1.0}", "octree.leaf_size: -1.0 is out of range, must be > 0"),
+    ("octree: {levels: 2.5}", "octree.levels: expected an integer"),
+    ("octree: {levels: 9}", "octree.levels: 9 is out of range, must be <= 8"),
+    ("decoder: {kind: mlp}", "decoder.kind: 'mlp' is not one of"),
+    ("refine: {enabled: 1}", "refine.enabled: expected true or false"),
+    ("trainer: {learning_rate: fast}", "trainer.learning_rate: expected a number, got 'fast'"),
+    ("sampling: {min_range: 70.0}", "sampling.min_range (70.0) must be below sampling.max_range"),
+])
+def test_bad_values_fail_naming_the_key_and_what_is_allowed(tmp_path, body, message):
+    path = write(tmp_path, "/**:\n  ros__parameters:\n    " + body + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert message in str(err.value) and str(path) in str(err.value)
+
+
+def test_files_without_parameters_for_this_node_are_rejected(tmp_path):
+    with pytest.raises(ConfigError, match="no entry for node 'mapper'"):
+        load_config(write(tmp_path, "other_node:\n  ros__parameters: {}\n"))
+    with pytest.raises(ConfigError, match="cannot read params file"):
+        load_config(tmp_path / "missing.yaml")
