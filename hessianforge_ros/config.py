@@ -82,8 +82,6 @@ class LossConfig:
     hessian_samples: int = _f(512, "near-surface samples per step given the Hessian term", min=1)
     fd_step: float = _f(0.05, "finite-difference step h of the hybrid biharmonic (m)", min=0.0,
                         min_exclusive=True)
-    hessian_scale_invariant: bool = _f(False, "divide the biharmonic energy by the mean |grad u|^2 "
-                                       "of near-surface samples (the plain energy rewards a flatter field)")
     fd_within_cell: bool = _f(False, "only use samples whose stencil stays inside one leaf cell "
                               "(across cell faces the trilinear field's Laplacian jumps)")
 
