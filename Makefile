@@ -21,13 +21,14 @@ IN_ENV = source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VEN
 DEMO_DIR := bags/demo
 DEMO_OUT := out/demo
 
-.PHONY: help venv build test test-all demo bench clean
+.PHONY: help venv build test test-all demo bench bench-quality clean
 
 help:
 	@echo "make demo      simulate a street, bag it, replay it into the mapper node, save the mesh"
 	@echo "make test      set up everything, build, run the default test suite (< 15 min on 2 cores)"
 	@echo "make test-all  also the slow tests"
-	@echo "make bench     the benchmark scripts (print tables, write JSON under out/bench)"
+	@echo "make bench     the speed benchmarks (print tables, write JSON under out/bench)"
+	@echo "make bench-quality  the reconstruction-quality table (ablation rows and baselines)"
 
 $(STAMP): requirements.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11 or newer is required")'
@@ -57,8 +58,20 @@ test-all: build
 demo: build
 	$(IN_ENV) bash bags/demo.sh $(DEMO_DIR) $(DEMO_OUT)
 
+BENCH_STAMP := $(VENV)/.bench-$(shell sha256sum requirements-bench.txt | cut -c1-16)
+
+$(BENCH_STAMP): $(STAMP) requirements-bench.txt
+	@echo "installing the benchmark extras into $(VENV) (log: $(VENV)/pip-bench.log)"
+	$(VENV)/bin/python -m pip install -r requirements-bench.txt > $(VENV)/pip-bench.log 2>&1 || { tail -n 40 $(VENV)/pip-bench.log; exit 1; }
+	touch $(BENCH_STAMP)
+
 bench: build
-	$(IN_ENV) for b in bench/*.py; do python $$b --out out/bench || exit 1; done
+	$(IN_ENV) for b in engine mesher refine node; do python bench/bench_$$b.py --out out/bench || exit 1; done
+
+# The README's quality table (about 15 minutes on 2 cores); bench_quality.py --help for full-size runs.
+bench-quality: build $(BENCH_STAMP)
+	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 30 --columns 1024 \
+	  --params params/demo.yaml --steps 10
 
 clean:
 	rm -rf build install log out
