@@ -82,7 +82,7 @@ class LossConfig:
     hessian_samples: int = _f(512, "near-surface samples per step given the Hessian term", min=1)
     fd_step: float = _f(0.05, "finite-difference step h of the hybrid biharmonic (m)", min=0.0,
                         min_exclusive=True)
-    fd_within_cell: bool = _f(False, "only use samples whose stencil stays inside one leaf cell "
+    fd_within_cell: bool = _f(True, "only use samples whose stencil stays inside one leaf cell "
                               "(across cell faces the trilinear field's Laplacian jumps)")
 
 
