@@ -346,6 +346,18 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.
                   "octree_mb": run.get("octree_mb")}
 
 
+def refine_row(hessian_mesh: trimesh.Trimesh, cfg, row_dir: Path, hessian_row: dict):
+    """Row 4 refines row 3's mesh (the same trained field), so the row isolates the refinement
+    instead of also measuring a second, slightly different training run."""
+    from hessianforge_ros.refine import refine_mesh
+    vertices, info = refine_mesh(hessian_mesh.vertices, hessian_mesh.faces, cfg.refine)
+    mesh = trimesh.Trimesh(vertices, hessian_mesh.faces, process=False)
+    atomic.export_mesh(mesh, row_dir / "mesh.ply")
+    info = {k: v for k, v in info.items() if isinstance(v, (int, float, str))}
+    info["training_s_of_row_3"] = hessian_row.get("time_s")
+    return mesh, info
+
+
 def crop_mesh(mesh: trimesh.Trimesh, region) -> trimesh.Trimesh:
     """The faces of ``mesh`` with a vertex inside ``region`` (the metrics crop the points exactly)."""
     inside = region.contains(np.asarray(mesh.vertices))
@@ -509,7 +521,9 @@ def main(argv=None) -> int:
         row["rss_start_mb"] = PeakRSS.current_mb()
         t0 = time.perf_counter()
         with PeakRSS() as mem:
-            if name in LEARNED:
+            if name == "refine" and "hessian" in meshes:
+                mesh, info = refine_row(meshes["hessian"], cfg, row_dir, rows["hessian"])
+            elif name in LEARNED:
                 mesh, info = run_learned(name, sim_dir, row_dir, args)
             elif name == "tsdf":
                 mesh, info = run_tsdf(sim_dir, cfg, row_dir)
