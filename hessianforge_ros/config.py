@@ -121,7 +121,8 @@ class RefineConfig:
     enabled: bool = _f(True, "apply the test-time refinement")
     iterations: int = _f(3, "refinement iterations (more over-smooths curved parts: see README)", min=0)
     step: float = _f(0.5, "eta in v <- v + eta*exp(-|Lv|)*(vbar - v)", min=0.0, max=1.0)
-    gate_scale: float = _f(1.0, "k in exp(-k|Lv|) (1/m); the paper uses 1", min=0.0)
+    gate_scale: float = _f(20.0, "k in exp(-k|Lv|) (1/m): 1 leaves the gate ~1 at metric scale (plain "
+                           "smoothing, shrinks thin parts); 20 measured best on the street", min=0.0)
     tolerance: float = _f(1e-6, "stop when the mean vertex move drops below this (m)", min=0.0)
     feature_preserving: bool = _f(False, "vertices on sharp edges move only along them; corners stay fixed")
     feature_angle: float = _f(45.0, "dihedral angle marking a sharp edge, and turn angle marking a corner (deg)", min=0.0, max=180.0)

@@ -234,11 +234,17 @@ def test_noisy_cube_flattens_and_keeps_its_edges():
         cos = np.clip((n[pairs[:, 0]] * n[pairs[:, 1]]).sum(axis=1), -1.0, 1.0)
         return np.degrees(np.arccos(cos))
 
-    refined, info = refine_mesh(noisy, faces, RefineConfig(iterations=10, feature_preserving=True))
+    # gate_scale 1: the gate stays ~1, i.e. the strongest smoothing; the feature rule must hold alone
+    refined, info = refine_mesh(noisy, faces, RefineConfig(iterations=10, gate_scale=1.0,
+                                                           feature_preserving=True))
     assert off_plane(refined) < 0.35 * off_plane(noisy)
     angles = dihedral(refined)
     assert angles.mean() > 80.0 and np.percentile(angles, 10) > 80.0
     assert info["fixed_vertices"] == 8 and info["sliding_vertices"] == 12 * 15
     # without the feature rule the same smoothing rounds the edges off
-    rounded, _ = refine_mesh(noisy, faces, RefineConfig(iterations=10, feature_preserving=False))
+    rounded, _ = refine_mesh(noisy, faces, RefineConfig(iterations=10, gate_scale=1.0,
+                                                        feature_preserving=False))
     assert dihedral(rounded).mean() < 60.0
+    # a sharper gate (the default) already spares the rough edges somewhat on its own
+    gated, _ = refine_mesh(noisy, faces, RefineConfig(iterations=10, feature_preserving=False))
+    assert dihedral(gated).mean() > dihedral(rounded).mean() + 5.0
