@@ -34,7 +34,6 @@ import os
 import resource
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -45,6 +44,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import scenes  # noqa: E402  (analytic test scene: exact ray casting)
+from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import config_from_flat  # noqa: E402
 from hessianforge_ros.device import pick_device  # noqa: E402
 from hessianforge_ros.octree import FeatureOctree  # noqa: E402
@@ -52,19 +52,6 @@ from hessianforge_ros.sampling import SURFACE, sample_scan  # noqa: E402
 
 SCAN_ORIGINS = [np.array([-2.0, -1.0, 1.5]), np.array([2.0, -1.0, 1.5])]
 SLOW_BATCH = 65536  # full autograd from this batch size on runs on the CPU only with --slow
-
-
-def write_json(path: Path, payload: dict) -> None:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def sync(device: torch.device) -> None:
@@ -327,7 +314,7 @@ def main(argv=None) -> None:
                "hessian_samples": hs_note, "memory_method": mem_note,
                "train_steps": rows, "skipped": skipped, "comparison": comparison_lines(rows),
                "octree_interpolate": query, "octree_memory": planes}
-    write_json(args.out / "engine.json", payload)
+    atomic.write_text(args.out / "engine.json", json.dumps(payload, indent=2) + "\n")
     print(f"\nwrote {args.out / 'engine.json'}")
 
 

@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -38,25 +36,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import scenes  # noqa: E402  (analytic test scene: exact ray casting and SDF)
+from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import config_from_flat  # noqa: E402
 from hessianforge_ros.device import pick_device  # noqa: E402
 from hessianforge_ros.field import NeuralSDF  # noqa: E402
 from hessianforge_ros.mesher import Mesher  # noqa: E402
 from hessianforge_ros.sampling import SURFACE, sample_scan  # noqa: E402
 from hessianforge_ros.trainer import Trainer  # noqa: E402
-
-
-def write_json(path: Path, payload: dict) -> None:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 class AnalyticSDF(NeuralSDF):
@@ -226,7 +212,7 @@ def main(argv=None) -> None:
                "scene": {"scans": args.scans, "max_range_m": args.max_range,
                          "train_steps_per_scan": args.train_steps, **info},
                "full_mesh": full, "update": updates}
-    write_json(args.out / "mesher.json", payload)
+    atomic.write_text(args.out / "mesher.json", json.dumps(payload, indent=2) + "\n")
     print(f"\nwrote {args.out / 'mesher.json'}")
 
 

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from hessianforge_ros import atomic
 from hessianforge_ros.config import RefineConfig
 from hessianforge_ros.refine import refine_mesh
 
@@ -60,19 +59,6 @@ def measure(vertices, faces, device: str, features: bool, iterations: int) -> di
             "per_iteration_s": per_iteration}
 
 
-def write_json(path: Path, payload: dict) -> None:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder")
@@ -105,7 +91,7 @@ def main(argv=None) -> None:
                "iterations_timed": args.iterations,
                "cuda_device": torch.cuda.get_device_name() if "cuda" in devices else None,
                "results": rows}
-    write_json(args.out / "refine.json", payload)
+    atomic.write_text(args.out / "refine.json", json.dumps(payload, indent=2) + "\n")
     print(f"wrote {args.out / 'refine.json'}")
 
 

@@ -1,4 +1,5 @@
 """ROS 2 bags: KITTI -> bag, ROS 1 -> ROS 2, reading back, damaged bags, the convert and replay tools."""
+import contextlib
 import os
 import random
 import shutil
@@ -333,11 +334,19 @@ def ros_node(monkeypatch):
         context.try_shutdown()
 
 
-def _start_replay(args):
+@contextlib.contextmanager
+def _replay(args):
+    """The replay tool in a subprocess; killed on the way out if it is still running."""
     env = {**os.environ, **DDS_ENV, "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([sys.executable, "-m", "hessianforge_ros.tools.replay", *map(str, args)],
+    proc = subprocess.Popen([sys.executable, "-m", "hessianforge_ros.tools.replay", *map(str, args)],
                             env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
 
 
 def _spin_until(executor, done, proc, timeout):
@@ -365,15 +374,10 @@ def test_replay_reaches_a_subscriber(tiny_bag, ros_node):
     for topic, _, _, raw in read_bag(tiny_bag):
         expected["/replayed" if topic == "/points" else topic].append(raw)
 
-    proc = _start_replay([tiny_bag, "--wait-for-subscribers", "--wait-timeout", "20", "--rate", "2",
-                          "--remap", "/points:=/replayed", "--qos", "reliable"])
-    try:
+    with _replay([tiny_bag, "--wait-for-subscribers", "--wait-timeout", "20", "--rate", "2",
+                  "--remap", "/points:=/replayed", "--qos", "reliable"]) as proc:
         _spin_until(executor, lambda: sum(map(len, received.values())) >= 6, proc, 30.0)
         out, err = proc.communicate(timeout=15)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert proc.returncode == 0, err
     # DDS may pad the serialized bytes to a 4-byte multiple, so compare the decoded messages.
     for topic, msgtype in (("/replayed", PointCloud2), ("/ground_truth", Odometry)):
@@ -395,18 +399,13 @@ def test_replay_loops_until_interrupted(tiny_bag, ros_node):
     node.create_subscription(Odometry, "/ground_truth", received.append, qos_profile_sensor_data,
                              raw=True)
     odometry = [raw for _, _, _, raw in read_bag(tiny_bag, ["/ground_truth"])]
-    proc = _start_replay([tiny_bag, "--wait-for-subscribers", "--wait-timeout", "20", "--loop",
-                          "--topics", "/ground_truth", "--start", "0.1", "--duration", "0.25",
-                          "--qos", "sensor"])
-    try:
+    with _replay([tiny_bag, "--wait-for-subscribers", "--wait-timeout", "20", "--loop",
+                  "--topics", "/ground_truth", "--start", "0.1", "--duration", "0.25",
+                  "--qos", "sensor"]) as proc:
         _spin_until(executor, lambda: len(received) >= 5, proc, 30.0)
         assert proc.poll() is None, proc.communicate()[1]
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=15)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert proc.returncode == 0, err
     assert len(received) >= 5  # scan 0 precedes --start; DDS may pad the bytes (see above)
     assert {deserialize_message(raw, Odometry).header.stamp.nanosec for raw in received} == {
