@@ -461,6 +461,10 @@ def parse_args(argv=None):
                         + " ".join(CPU_SMALL))
     p.add_argument("--rows", nargs="+", default=ORDER, metavar="ROW",
                    help=f"subset of rows, by name or number 1-6: {' '.join(ORDER)}")
+    p.add_argument("--reuse", nargs="*", default=[], metavar="ROW",
+                   help="rows (names or numbers) whose mesh, time and memory are taken from the "
+                        "previous run in --out instead of being recomputed (e.g. keep the baselines "
+                        "while changing the method); needs the same simulation settings")
     p.add_argument("--eval-samples", type=int, default=1_000_000,
                    help="points sampled on each mesh and on the ground truth for the metrics")
     return p.parse_args(argv)
@@ -480,6 +484,25 @@ def _select_rows(items) -> list[str]:
             else:
                 raise SystemExit(f"--rows: unknown row {part!r}; choose from {ORDER} or 1-{len(ORDER)}")
     return [n for n in ORDER if n in chosen]
+
+
+def _previous_rows(out: Path, names: list[str], simulated: bool) -> dict[str, dict]:
+    """The rows ``names`` of the previous run's quality.json in ``out`` (for ``--reuse``)."""
+    if not names:
+        return {}
+    if simulated:
+        raise SystemExit("--reuse: the simulation was just (re)made, so the previous rows do not "
+                         "belong to it")
+    path = out / "quality.json"
+    try:
+        old = {r["name"]: r for r in json.loads(path.read_text())["rows"]}
+    except (OSError, ValueError, KeyError) as exc:
+        raise SystemExit(f"--reuse: cannot read the previous rows from {path}: {exc}")
+    missing = [n for n in names if n not in old or old[n].get("skipped")
+               or not (out / "rows" / n / "mesh.ply").exists()]
+    if missing:
+        raise SystemExit(f"--reuse: no previous mesh for row(s) {' '.join(missing)} in {out}")
+    return {n: old[n] for n in names}
 
 
 def main(argv=None) -> int:
@@ -502,12 +525,21 @@ def main(argv=None) -> int:
     print("TSDF row: ray-based projective TSDF written with numpy on the LiDAR rays "
           "(Open3D is not in the project's requirements)")
 
+    reuse = _select_rows(args.reuse) if args.reuse else []
+    previous = _previous_rows(out, reuse, simulated)
     meshes: dict[str, trimesh.Trimesh] = {}
     rows: dict[str, dict] = {}
     for name in names:
         row = {"name": name, "label": ROWS[name], "index": ORDER.index(name) + 1}
         rows[name] = row
         row_dir = out / "rows" / name
+        if name in previous:
+            for key in ("time_s", "peak_mb", "rss_start_mb", "info", "faces"):
+                row[key] = previous[name].get(key)
+            row["reused"] = True
+            meshes[name] = metrics.load_mesh(row_dir / "mesh.ply")
+            print(f"row {name}: reused from the previous run ({len(meshes[name].faces)} faces)")
+            continue
         if name == "poisson":
             try:
                 import open3d  # noqa: F401
@@ -591,6 +623,8 @@ def main(argv=None) -> int:
         verdict = "improved" if c["improved"] else "did NOT improve"
         lines.append(f"- {c['what']}: {_fmt(c['before'], 4)} -> {_fmt(c['after'], 4)}: {verdict}")
     skipped = [f"- row {r['index']} ({r['label']}) skipped: {r['reason']}" for r in ordered if r.get("skipped")]
+    skipped += [f"- row {r['index']} ({r['label']}): mesh, time and memory reused from an earlier run "
+                "(`--reuse`)" for r in ordered if r.get("reused")]
     total_s = time.perf_counter() - t_start
 
     print("\n" + text)

@@ -299,34 +299,78 @@ class VoxelRegion:
         lo: ``(3,)`` int64 index of the grid's first voxel.
         dims: ``(3,)`` int64 grid size in voxels.
         codes: ``(K,)`` sorted int64 codes of the occupied voxels.
+        margin: a point belongs to the region when it lies within this distance (m) of an
+            occupied voxel (see :meth:`contains`).
     """
 
     voxel: float
     lo: np.ndarray
     dims: np.ndarray
     codes: np.ndarray
+    margin: float = 0.05
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        """``(N,)`` bool: which of the ``(N, 3)`` points (m) fall in an occupied voxel."""
-        keys = _voxel_keys(np.asarray(points, dtype=np.float64), self.voxel)
-        inside = np.all((keys >= self.lo) & (keys < self.lo + self.dims), axis=1)
-        mask = np.zeros(len(keys), dtype=bool)
-        mask[inside] = np.isin(_encode(keys[inside], self.lo, self.dims), self.codes)
+        """``(N,)`` bool: which of the ``(N, 3)`` points (m) lie within ``margin`` of an occupied voxel."""
+        index, keys = _voxels_near(points, self.voxel, self.margin)
+        ok = np.all((keys >= self.lo) & (keys < self.lo + self.dims), axis=1)
+        hit = np.zeros(len(keys), dtype=bool)
+        query = _encode(keys[ok], self.lo, self.dims)
+        at = np.minimum(np.searchsorted(self.codes, query), max(len(self.codes) - 1, 0))
+        hit[ok] = self.codes[at] == query if len(self.codes) else False
+        mask = np.zeros(len(np.asarray(points).reshape(-1, 3)), dtype=bool)
+        mask[index[hit]] = True
         return mask
 
 
-def common_region(point_sets: Sequence[np.ndarray], voxel: float = 0.25) -> VoxelRegion:
-    """The voxels occupied by every point set, e.g. by samples of every compared prediction.
+_NEIGHBOURS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+
+def _voxels_near(points: np.ndarray, voxel: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every (point, voxel) pair with the voxel within ``margin`` (m) of the point.
+
+    Args:
+        points: ``(N, 3)`` points (m).
+        voxel: voxel edge (m), grid aligned to the origin.
+        margin: distance (m), below half the voxel.
+
+    Returns:
+        ``(index (M,), keys (M, 3))``: point indices and integer voxel indices; each point's own
+        voxel comes first, so ``M >= N``.
+    """
+    scaled = np.asarray(points, dtype=np.float64).reshape(-1, 3) / voxel
+    own = np.floor(scaled).astype(np.int64)
+    frac = (scaled - own) * voxel  # position inside the own voxel (m)
+    index, keys = [np.arange(len(own))], [own]
+    for offset in _NEIGHBOURS[np.any(_NEIGHBOURS != 0, axis=1)]:
+        gap = np.where(offset < 0, frac, np.where(offset > 0, voxel - frac, 0.0))  # to its box
+        near = np.flatnonzero(np.einsum("nd,nd->n", gap, gap) <= margin**2)
+        index.append(near)
+        keys.append(own[near] + offset)
+    return np.concatenate(index), np.concatenate(keys)
+
+
+def common_region(point_sets: Sequence[np.ndarray], voxel: float = 0.25,
+                  margin: float = 0.05) -> VoxelRegion:
+    """The voxels every point set reaches, e.g. samples of every compared prediction.
 
     Rule: a voxel of edge ``voxel`` belongs to the region when each set has at least one point in
-    it. Evaluating every method and the GT inside the region compares them on the surface all of
-    them reconstructed. The default 0.25 m is coarse enough that two reconstructions of one
-    surface a few centimetres apart share their voxels, and fine enough to exclude holes of a
-    metre.
+    it or within ``margin`` of it; a point belongs to the region when it lies in, or within
+    ``margin`` of, a region voxel. Evaluating every method and the GT inside the region compares
+    them on the surface all of them reconstructed. The margin makes the rule indifferent to where
+    a surface lies in the grid: a road on the face z = 0 between two voxel layers, predicted a
+    centimetre below by one method and a centimetre above by another, is in the region with its
+    GT points on the face; strict voxel membership would lose it, and score correct surface as
+    false. Borders: the region ends at the voxel face past the last point of the shortest
+    surface, plus one more voxel when that point lies within the margin of the face (so up to
+    one voxel plus the margin beyond it). The default 0.25 m is coarse enough that two
+    reconstructions of one surface a few centimetres apart share their voxels, and fine enough
+    to exclude holes of a metre.
 
     Args:
         point_sets: one or more ``(N_i, 3)`` point arrays (m).
         voxel: voxel edge (m).
+        margin: tolerance (m), in [0, voxel / 2); by default half the 10 cm F-score threshold,
+            more than the few centimetres by which good reconstructions straddle a face.
 
     Returns:
         The region; it may be empty.
@@ -335,16 +379,18 @@ def common_region(point_sets: Sequence[np.ndarray], voxel: float = 0.25) -> Voxe
         raise ValueError("common_region needs at least one point set")
     if not voxel > 0:
         raise ValueError(f"voxel must be > 0, got {voxel}")
-    keys = [_voxel_keys(np.asarray(p, dtype=np.float64).reshape(-1, 3), voxel) for p in point_sets]
+    if not 0 <= margin < voxel / 2:
+        raise ValueError(f"margin must be in [0, voxel / 2), got {margin}")
+    keys = [_voxels_near(p, voxel, margin)[1] for p in point_sets]
     if any(len(k) == 0 for k in keys):
         lo, dims, codes = np.zeros(3, np.int64), np.ones(3, np.int64), np.zeros(0, np.int64)
-        return VoxelRegion(voxel, lo, dims, codes)
+        return VoxelRegion(voxel, lo, dims, codes, margin)
     lo = np.min([k.min(axis=0) for k in keys], axis=0)
     dims = np.max([k.max(axis=0) for k in keys], axis=0) - lo + 1
     codes = np.unique(_encode(keys[0], lo, dims))
     for k in keys[1:]:
         codes = np.intersect1d(codes, _encode(k, lo, dims))
-    return VoxelRegion(voxel, lo, dims, codes)
+    return VoxelRegion(voxel, lo, dims, codes, margin)
 
 
 # ---------------------------------------------------------------------------------------------

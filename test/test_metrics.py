@@ -104,18 +104,39 @@ def test_half_cover():
 
 
 def test_common_region_compares_methods_on_shared_surface():
-    full, half = square(), square(x_range=(-1.0, 0.0))
+    # The half square ends inside the voxel column [-0.25, 0): the region ends at x = 0, plus the
+    # 5 cm margin.
+    full, half = square(), square(x_range=(-1.0, -0.1))
     samples = [metrics.sample_mesh(p, 50_000, seed=3) for p in (full, half)]
     region = metrics.common_region(samples, voxel=0.25)
-    assert region.contains(np.array([[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [-0.5, 0.0, 1.0]])
-                           ).tolist() == [True, False, False]
-    for pred in (full, half):
+    assert region.contains(np.array([[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [-0.5, 0.0, 1.0],
+                                     [0.03, 0.0, 0.0], [0.07, 0.0, 0.0]])
+                           ).tolist() == [True, False, False, True, False]
+    for pred, missed in ((full, 0.0), (half, 0.05)):
         m = metrics.evaluate_mesh(pred, square(), FINE, region=region)
-        assert m.recall == 100.0 and m.precision == 100.0
+        assert m.precision == 100.0
+        # the region's GT spans x in [-1, 0.05]; the half misses the strip 10-15 cm past its end
+        assert m.recall == pytest.approx(100.0 * (1.0 - missed / 1.05), abs=0.5)
     empty = metrics.common_region([samples[0], samples[1] + 10.0])
     assert len(empty.codes) == 0
     with pytest.raises(ValueError, match="region"):
         metrics.evaluate_mesh(full, square(), FINE, region=empty)
+
+
+def test_common_region_holds_a_surface_on_a_voxel_face():
+    # The GT plane z = 0 lies on a face of the region's voxel grid; one method predicts it 1 cm
+    # below (voxel layer -1 only), the other 1 cm above (layer 0 only). Strict voxel membership
+    # would leave no shared voxel (or drop the GT points) and score correct surfaces as missing.
+    below, above = square(z=-0.01), square(z=0.01)
+    samples = [metrics.sample_mesh(p, 50_000, seed=4) for p in (below, above)]
+    region = metrics.common_region(samples, voxel=0.25)
+    assert region.contains(np.array([[0.3, 0.3, 0.0], [0.3, 0.3, -0.04], [0.3, 0.3, 0.4]])
+                           ).tolist() == [True, True, False]
+    for pred in (below, above):
+        m = metrics.evaluate_mesh(pred, square(), FINE, region=region)
+        assert m.precision == 100.0 and m.recall == 100.0
+        assert m.accuracy_cm == pytest.approx(1.0, abs=0.1)
+        assert m.n_gt > 0.9 * metrics.evaluate_mesh(pred, square(), FINE).n_gt
 
 
 def test_evaluate_points_matches_analytic_offset():
