@@ -98,12 +98,14 @@ class FeatureOctree(nn.Module):
         points = points.detach().to(self.device_, torch.float32)
         replaced = {}
         leaf_ijk, _ = self._cell(points, 0)
-        new_leaves = self.leaves.missing(morton.encode(leaf_ijk))
+        leaf_codes = torch.unique(morton.encode(leaf_ijk))  # 1-D unique: far cheaper than rows
+        new_leaves = self.leaves.missing(leaf_codes)
         if new_leaves.numel():
             self.leaves.insert(new_leaves, torch.zeros_like(new_leaves))
+        leaf_ijk = morton.decode(leaf_codes)
         for level in range(self.levels):
             ijk = leaf_ijk >> level  # floor division by 2**level, also for negative coordinates
-            nodes = torch.unique(ijk, dim=0)
+            nodes = morton.decode(torch.unique(morton.encode(ijk)))
             corner_codes = morton.encode((nodes[:, None, :] + CORNERS.to(self.device_)).reshape(-1, 3))
             new = self.corners[level].missing(corner_codes)
             if new.numel() == 0:

@@ -43,6 +43,24 @@ def valid_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig) 
     return torch.isfinite(r) & (r >= cfg.min_range) & (r <= cfg.max_range)
 
 
+def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
+                 steps: int = 5) -> torch.Tensor:
+    """Points along every valid ray within +-2 sigma of its hit: where the scan puts surface.
+
+    The octree is allocated over these, not only over the training samples, so that every
+    measured hit (not just the ``rays_per_scan`` drawn for training) gets feature nodes on both
+    sides of the surface and the mesher finds the whole observed surface.
+
+    Args: points (N,3) world hits (m); origin (3,) sensor position (m); steps along each ray.
+    Returns: (N' * steps, 3) world points (m), N' the valid hits.
+    """
+    hits = points[valid_rays(points, origin, cfg)]
+    ray = hits - origin
+    d = ray / torch.linalg.norm(ray, dim=-1, keepdim=True)
+    t = torch.linspace(-2.0, 2.0, steps, device=points.device) * cfg.surface_sigma  # (S,)
+    return (hits[:, None, :] + d[:, None, :] * t[None, :, None]).reshape(-1, 3)
+
+
 def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
                 generator: torch.Generator | None = None) -> Samples:
     """Draw surface and free-space samples along up to ``cfg.rays_per_scan`` rays of a scan.

@@ -23,7 +23,7 @@ from .field import NeuralSDF
 from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_in_one_cell,
                      stencil_inside)
 from .replay import ReplayBuffer
-from .sampling import SURFACE, Samples, sample_scan
+from .sampling import SURFACE, Samples, sample_scan, surface_band
 
 
 @dataclass
@@ -71,8 +71,9 @@ class Trainer:
         pts = as_tensor(points_world, self.device)
         org = as_tensor(origin, self.device).reshape(3)
         samples = sample_scan(pts, org, self.cfg.sampling, self.generator)
+        band = surface_band(pts, org, self.cfg.sampling)
         with self.lock:
-            replaced = self.field.octree.allocate(samples.points[samples.kind == SURFACE])
+            replaced = self.field.octree.allocate(torch.cat([band, samples.points[samples.kind == SURFACE]]))
             self._carry_optimizer_state(replaced)
             samples = samples.select(self.field.octree.inside(samples.points))
             self.current = samples

@@ -113,3 +113,19 @@ def test_snapshot_is_independent_of_further_training():
         tr.step()
     assert torch.allclose(snap.query(q)[0], before, equal_nan=True)
     assert not torch.allclose(tr.field.query(q)[0], before, equal_nan=True)
+
+
+def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays():
+    # 200 of ~10^4 rays are drawn for training; the octree must still cover every hit, with
+    # leaves on both sides of the surface along the ray, or the mesher leaves holes between the
+    # drawn rays.
+    tr = Trainer(small_config(**{"sampling.rays_per_scan": 200}))
+    origin = TRAJECTORY[2]
+    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
+    tr.add_scan(noisy, origin)
+    hits = torch.from_numpy(noisy.astype(np.float32))
+    ray = hits - torch.from_numpy(origin.astype(np.float32))
+    valid = ray.norm(dim=1) > tr.cfg.sampling.min_range
+    d = ray / ray.norm(dim=1, keepdim=True)
+    for offset in (-0.1, 0.0, 0.1):  # m along the ray, within the +-2 sigma band
+        assert tr.field.octree.inside(hits[valid] + offset * d[valid]).all()
