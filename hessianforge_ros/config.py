@@ -112,6 +112,8 @@ class MesherConfig:
     block_cells: int = _f(32, "cells per edge of a meshing block", min=2, max=512)
     chunk_points: int = _f(262144, "SDF points per query chunk (bounds memory)", min=1)
     min_component_faces: int = _f(50, "connected components with fewer faces are dropped", min=0)
+    min_leaf_samples: int = _f(1, "a cell is meshed only when its 8 corners lie in leaves with at "
+                                  "least this many training samples (0: any allocated leaf)", min=0)
     local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
                              min_exclusive=True)
 

@@ -2,8 +2,10 @@
 
 Space is cut into cubic blocks of ``block_cells`` grid cells (edge ``block_cells * resolution`` m) on a
 global grid anchored at the origin, so neighbouring blocks share their boundary samples exactly. Only
-blocks overlapping allocated leaf nodes are meshed, and inside a block only *observed* cells (all 8
-corners inside allocated leaves) keep their triangles: no surface is invented in unknown space.
+blocks overlapping allocated leaf nodes are meshed, and inside a block only *observed* cells keep their
+triangles: all 8 corners in allocated leaves that training samples fell in (``min_leaf_samples``;
+leaves exist wherever a scan measured surface, but the field is only fitted where samples were
+drawn). No surface is invented in unknown or unfitted space.
 
 ``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the timer's
 cheap path), ``full_mesh`` re-meshes everything (the save service).
@@ -69,22 +71,26 @@ class Mesher:
         for g in range(0, len(blocks), per_group):
             group = blocks[g:g + per_group]
             pts = np.concatenate([self._grid(b) for b in group])
-            sdf, inside = field.query(torch.from_numpy(pts), chunk=self.cfg.chunk_points)
-            sdf = sdf.cpu().numpy().reshape(len(group), n, n, n)
-            inside = inside.cpu().numpy().reshape(len(group), n, n, n)
-            for b, values, ins in zip(group, sdf, inside):
-                mesh = self._mesh_block(b, values, ins)
+            grid = torch.from_numpy(pts)
+            sdf, inside = field.query(grid, chunk=self.cfg.chunk_points)
+            fitted = field.octree.support(grid) >= self.cfg.min_leaf_samples
+            shape = (len(group), n, n, n)
+            sdf = sdf.cpu().numpy().reshape(shape)
+            inside = inside.cpu().numpy().reshape(shape)
+            fitted = (fitted.cpu().numpy() & inside.reshape(-1)).reshape(shape)
+            for b, values, ins, fit in zip(group, sdf, inside, fitted):
+                mesh = self._mesh_block(b, values, ins, fit)
                 if mesh is not None:
                     out[tuple(int(v) for v in b)] = mesh
         return out
 
-    def _mesh_block(self, block, values: np.ndarray, inside: np.ndarray):
+    def _mesh_block(self, block, values: np.ndarray, inside: np.ndarray, fitted: np.ndarray):
         c = self.cells
         observed = np.ones((c, c, c), dtype=bool)
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    observed &= inside[dx:dx + c, dy:dy + c, dz:dz + c]
+                    observed &= fitted[dx:dx + c, dy:dy + c, dz:dz + c]
         if not observed.any():
             return None
         seen = values[inside]

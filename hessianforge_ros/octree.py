@@ -8,7 +8,10 @@ vector of size H; corners are shared by neighbouring nodes of the same level.
 Per level, the hash table is a sorted tensor of corner Morton codes with the row of each corner in a
 growing feature matrix; a lookup is one vectorised ``searchsorted``. The finest level also keeps the
 sorted codes of its allocated nodes: a query point is *inside* the map when its leaf node is allocated
-(then its enclosing coarser nodes are too, and all their corners exist).
+(then its enclosing coarser nodes are too, and all their corners exist). Each leaf also counts the
+training samples that fell in it (its *support*): leaves are allocated wherever a scan measured
+surface, but the field is only fitted where samples were drawn, and the mesher uses the count to
+keep surface where there was data.
 """
 from __future__ import annotations
 
@@ -127,7 +130,20 @@ class FeatureOctree(nn.Module):
                     new.numel(), self.dim, device=self.device_) * self.cfg.feature_init_std
         return replaced
 
+    def add_support(self, points: torch.Tensor) -> None:
+        """Count each of ``points`` (N,3) in the support of its leaf (points outside are ignored)."""
+        leaf_ijk, _ = self._cell(points.detach().to(self.device_), 0)
+        codes = morton.encode(leaf_ijk)
+        pos = torch.searchsorted(self.leaves.keys, codes).clamp_(max=max(len(self.leaves) - 1, 0))
+        found = self.leaves.keys[pos] == codes if len(self.leaves) else torch.zeros_like(codes, dtype=torch.bool)
+        self.leaves.values.index_add_(0, pos[found], torch.ones_like(pos[found]))
+
     # ------------------------------------------------------------------ queries
+    def support(self, points: torch.Tensor) -> torch.Tensor:
+        """(N,3) -> (N,) int64: training samples counted in the point's leaf (0 outside the map)."""
+        leaf_ijk, _ = self._cell(points.detach().to(self.device_), 0)
+        return self.leaves.find(morton.encode(leaf_ijk))[0]
+
     def inside(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) bool: the point's leaf node is allocated."""
         leaf_ijk, _ = self._cell(points.detach(), 0)
@@ -182,6 +198,7 @@ class FeatureOctree(nn.Module):
         return {
             "cfg": self.cfg.__dict__.copy(),
             "leaves": self.leaves.keys.clone(),
+            "leaf_support": self.leaves.values.clone(),
             "corner_keys": [t.keys.clone() for t in self.corners],
             "corner_rows": [t.values.clone() for t in self.corners],
             "features": [p.detach()[: n].clone() for p, n in zip(self.features, self.counts)],
@@ -191,7 +208,10 @@ class FeatureOctree(nn.Module):
     def from_state(cls, state: dict, device: torch.device | str = "cpu") -> "FeatureOctree":
         tree = cls(OctreeConfig(**state["cfg"]), device)
         tree.leaves.keys = state["leaves"].to(tree.device_)
-        tree.leaves.values = torch.zeros_like(tree.leaves.keys)
+        # maps saved before leaves counted their samples were allocated from samples only
+        support = state.get("leaf_support")
+        tree.leaves.values = (support.to(tree.device_) if support is not None
+                              else torch.ones_like(tree.leaves.keys))
         for level in range(tree.levels):
             tree.corners[level].keys = state["corner_keys"][level].to(tree.device_)
             tree.corners[level].values = state["corner_rows"][level].to(tree.device_)

@@ -75,6 +75,7 @@ class Trainer:
         with self.lock:
             replaced = self.field.octree.allocate(torch.cat([band, samples.points[samples.kind == SURFACE]]))
             self._carry_optimizer_state(replaced)
+            self.field.octree.add_support(samples.points[samples.kind == SURFACE])
             samples = samples.select(self.field.octree.inside(samples.points))
             self.current = samples
             self.replay.add(samples)

@@ -5,7 +5,7 @@
       hidden_dim: 64
       latent_dim: 16
     sampling:
-      rays_per_scan: 65536
+      rays_per_scan: 8000
       max_range: 40.0
     loss:
       hessian_samples: 64

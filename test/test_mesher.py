@@ -49,6 +49,12 @@ def mesher_config(**overrides):
     return config_from_flat(values)
 
 
+def fill(field, points):
+    """Allocate leaves over ``points`` and count them as training samples, as the trainer does."""
+    field.octree.allocate(points)
+    field.octree.add_support(points)
+
+
 def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0):
     """Grow the octree over the surface samples of exact scans, as ``Trainer.add_scan`` does."""
     gen = torch.Generator().manual_seed(0)
@@ -57,7 +63,7 @@ def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0
                                beams=16, columns=180)
         hits = torch.from_numpy((exact + SHIFT).astype(np.float32))
         samples = sample_scan(hits, torch.tensor(origin, dtype=torch.float32), cfg.sampling, gen)
-        field.octree.allocate(samples.points[samples.kind == SURFACE])
+        fill(field, samples.points[samples.kind == SURFACE])
     return field
 
 
@@ -166,11 +172,33 @@ def test_unobserved_holes_stay_open():
     hole = (np.abs(x) < 1.0) & (np.abs(y) < 1.0)  # the leaves of [-1, 1]^2 stay unallocated
     pts = np.stack([x[~hole], y[~hole]], -1)
     for z in (-0.5 * w, 0.5 * w):
-        field.octree.allocate(torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32)))
+        fill(field, torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32)))
     mesh = Mesher(cfg.mesher).full_mesh(field)
     assert len(mesh.faces) > 1000
     v = mesh.vertices
     assert not ((np.abs(v[:, 0]) < 0.99) & (np.abs(v[:, 1]) < 0.99)).any()
+
+
+def test_allocated_leaves_without_training_samples_are_not_meshed():
+    """Leaves exist wherever a scan measured surface; only cells in leaves that samples fell in are
+    meshed, so a sheet allocated but never fitted leaves no surface."""
+    cfg = mesher_config()
+    field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
+    w = field.octree.leaf_size
+    u = (np.arange(-15, 15) + 0.5) * w  # leaf centres, x and y in [-3, 3]
+    x, y = np.meshgrid(u, u, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel()], -1)
+    fitted = pts[:, 0] < 0.0
+    for z in (-0.5 * w, 0.5 * w):
+        layer = torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32))
+        field.octree.allocate(layer)  # the whole sheet
+        field.octree.add_support(layer[torch.from_numpy(fitted)])  # samples only at x < 0
+    mesh = Mesher(cfg.mesher).full_mesh(field)
+    v = mesh.vertices
+    assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
+    assert v[:, 0].max() <= 1e-6  # the last fitted leaves end at x = 0
+    everything = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "min_leaf_samples": 0})).full_mesh(field)
+    assert everything.vertices[:, 0].max() > 2.5
 
 
 # ---------------------------------------------------------------------------- (c) accuracy
@@ -269,7 +297,7 @@ def test_small_components_are_dropped():
     field = ExactField(cfg, fn=plane_and_pebble)
     u = np.arange(-2.0, 2.0, 0.05)
     x, y, z = np.meshgrid(u, u, np.arange(-0.2, 1.3, 0.05), indexing="ij")
-    field.octree.allocate(torch.from_numpy(np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)))
+    fill(field, torch.from_numpy(np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)))
 
     def mesh_with(threshold):
         return Mesher(mesher_config(**{"mesher.min_component_faces": threshold}).mesher).full_mesh(field)
@@ -310,7 +338,7 @@ def test_field_without_a_zero_crossing_gives_an_empty_mesh():
     cfg = mesher_config()
     for value in (0.5, -0.5):
         field = ExactField(cfg, fn=lambda p, value=value: np.full(len(p), value))
-        field.octree.allocate(torch.rand(2000, 3) * 4.0)
+        fill(field, torch.rand(2000, 3) * 4.0)
         mesh = Mesher(cfg.mesher).full_mesh(field)
         assert len(mesh.vertices) == 0 and len(mesh.faces) == 0
 

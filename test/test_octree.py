@@ -108,3 +108,16 @@ def test_state_round_trip_preserves_queries():
     a, _ = tree.interpolate(pts)
     b, _ = twin.interpolate(pts)
     assert torch.allclose(a, b)
+
+
+def test_leaves_count_their_training_samples_and_keep_the_count_in_state():
+    tree = FeatureOctree(OctreeConfig(leaf_size=0.5, levels=2, feature_dim=2))
+    pts = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.3, 0.1], [1.2, 0.1, 0.1], [5.0, 5.0, 5.0]])
+    tree.allocate(pts[:3])
+    tree.add_support(pts)  # the last point has no leaf: ignored
+    tree.add_support(pts[:1])
+    assert tree.support(pts).tolist() == [3, 3, 1, 0]
+    again = FeatureOctree.from_state(tree.state())
+    assert again.support(pts).tolist() == [3, 3, 1, 0]
+    tree.allocate(torch.tensor([[-3.0, 0.0, 0.0]]))  # growth keeps the counts with their leaves
+    assert tree.support(torch.cat([pts, torch.tensor([[-3.0, 0.0, 0.0]])])).tolist() == [3, 3, 1, 0, 0]
