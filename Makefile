@@ -70,8 +70,8 @@ bench: build
 
 # The README's quality table (about 15 minutes on 2 cores); bench_quality.py --help for full-size runs.
 bench-quality: build $(BENCH_STAMP)
-	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 30 --columns 1024 \
-	  --params params/demo.yaml --steps 10
+	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 100 --columns 1024 \
+	  --params params/offline_cpu.yaml
 
 clean:
 	rm -rf build install log out

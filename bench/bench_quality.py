@@ -3,6 +3,7 @@
     python bench/bench_quality.py --out out/bench [--frames 100] [--seed 0] [--noise 0.02]
                                   [--beams 64] [--columns 2048] [--steps N] [--params FILE]
                                   [--cpu-small] [--rows plain vcycle hessian refine tsdf poisson]
+                                  [--reuse ROW ...]
 
 One seeded street is simulated into OUT/sim (kept when it exists with the same settings). Every
 learned row runs the offline mapper (``tools/map.py``) in this process with ground-truth poses:

@@ -14,6 +14,15 @@ The biharmonic operator lap^2 u = sum_ij d^4 u / dx_i^2 dx_j^2 is computed two w
 * ``hybrid`` (the paper's): lap u by autograd (second order), then a central finite-difference
   Laplacian of lap u in space with metric step h: sum_i (L(x+h e_i) - 2 L(x) + L(x-h e_i)) / h^2.
 * ``autograd`` (reference): autograd applied twice more to lap u, for tests and cost comparison.
+
+What the term can see (measured, see the README): features interpolated trilinearly are harmonic
+inside every cell (linear in each coordinate, so d^2 f / dx_i^2 = 0), and the autograd Laplacian of
+u = g(f(x)) is sum_i g''(f) |df/dx_i|^2. It reads the decoder's curvature, not the corner-to-corner
+feature variation that makes the zero set bumpy (that roughness sits in gradient jumps on cell
+faces, which pointwise autograd never evaluates). Lowering the energy therefore means straightening
+the decoder or shrinking |df/dx|, i.e. flattening the field, which is what large weights do.
+A 25-point finite-difference biharmonic of u across cells does see the bumps, but measured worse
+still on the street (it also constrains the free field 0.2 m off the surface).
 """
 from __future__ import annotations
 

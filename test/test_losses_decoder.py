@@ -4,6 +4,7 @@ import math
 import pytest
 import torch
 
+from hessianforge_ros import morton
 from hessianforge_ros.config import DecoderConfig, OctreeConfig
 from hessianforge_ros.decoder import PlainDecoder, VCycleDecoder, make_decoder
 from hessianforge_ros.field import NeuralSDF
@@ -26,6 +27,28 @@ def test_biharmonic_hybrid_and_autograd_match_the_analytic_value_on_a_polynomial
     # lap u is quadratic here, so the central difference is exact up to rounding
     assert torch.allclose(full, torch.full_like(full, POLY_BILAP), atol=1e-8)
     assert torch.allclose(hybrid, torch.full_like(hybrid, POLY_BILAP), atol=1e-6)
+
+
+def test_hybrid_biharmonic_is_blind_to_trilinear_roughness():
+    # A field of interpolated features through a linear map is piecewise trilinear, hence harmonic
+    # inside every cell: however rough its corner values, autograd's Laplacian and so the hybrid
+    # biharmonic read zero (the limitation losses.py documents). A rough field built the same way
+    # must still be rough, or the test proves nothing: its values at cell centres deviate from the
+    # plane by the noise.
+    torch.manual_seed(1)
+    tree = NeuralSDF(OctreeConfig(leaf_size=0.5, levels=1, feature_dim=1),
+                     DecoderConfig(kind="plain", hidden_dim=4)).double().octree
+    tree.allocate((torch.rand(2000, 3) * 4).float())
+    table = tree.corners[0]
+    corners = torch.empty(tree.counts[0], 3, dtype=torch.float64)
+    corners[table.values] = morton.decode(table.keys).double() * tree.leaf_size
+    noise = 0.05 * torch.randn(len(corners), dtype=torch.float64)
+    tree.features[0].data = (corners[:, 2] - 2.0 + noise)[:, None]
+    u = lambda x: tree.interpolate(x)[0][:, 0, 0]
+    x = torch.rand(64, 3, dtype=torch.float64) * 2 + 1
+    assert biharmonic(u, x, "hybrid", h=0.2).detach().abs().max() < 1e-8
+    centres = (torch.floor(x / 0.5) + 0.5) * 0.5
+    assert (u(centres).detach() - (centres[:, 2] - 2.0)).abs().mean() > 0.01
 
 
 def test_biharmonic_hybrid_agrees_with_autograd_on_a_network_field():
