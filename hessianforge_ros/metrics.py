@@ -697,7 +697,7 @@ def render_error_png(pred_points: np.ndarray, errors: np.ndarray, path: str | os
 def render_meshes_side_by_side(panels: Sequence[tuple[str, np.ndarray, np.ndarray]],
                                path: str | os.PathLike, max_error: float = 0.1,
                                title: str | None = None) -> None:
-    """Benchmark figure: one top-down panel per method, same axes and colour scale.
+    """Benchmark figure: one top-down panel per method (rows of up to 3), same axes and colour scale.
 
     Args:
         panels: ``(name, points (N_i, 3) in m, errors (N_i,) in m)`` per method, e.g. each
@@ -734,9 +734,18 @@ def render_meshes_side_by_side(panels: Sequence[tuple[str, np.ndarray, np.ndarra
     lo, hi = everything[:, :2].min(axis=0), everything[:, :2].max(axis=0)
     margin = 0.02 * max(float((hi - lo).max()), 1e-6)
 
-    fig = Figure(figsize=(5.0 * len(shown) + 1.0, 5.0), dpi=150)
+    # panels in rows of up to 3, each as wide as 7 in and as tall as the scene's aspect needs
+    cols = min(3, len(shown))
+    rows = math.ceil(len(shown) / cols)
+    extent = hi - lo + 2.0 * margin
+    panel_h = float(np.clip(7.0 * extent[1] / extent[0], 1.5, 7.0))
+    fig = Figure(figsize=(7.0 * cols + 1.5, (panel_h + 0.9) * rows + 0.6), dpi=150,
+                 layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, len(shown), squeeze=False)[0]
+    grid = fig.subplots(rows, cols, squeeze=False)
+    axes = list(grid.reshape(-1))
+    for spare in axes[len(shown):]:
+        spare.set_visible(False)
     norm = Normalize(vmin=0.0, vmax=100.0 * max_error)
     for ax, (name, points, errors) in zip(axes, shown):
         scatter = ax.scatter(points[:, 0], points[:, 1], c=100.0 * errors, s=0.3, linewidths=0,
@@ -747,7 +756,7 @@ def render_meshes_side_by_side(panels: Sequence[tuple[str, np.ndarray, np.ndarra
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title(name)
-    fig.colorbar(scatter, ax=list(axes), extend="max", label="error (cm)")
+    fig.colorbar(scatter, ax=axes[:len(shown)], extend="max", label="error (cm)", shrink=0.9)
     if title:
         fig.suptitle(title)
 
