@@ -101,7 +101,9 @@ def build_fields(kinds, n_scans, max_range, train_steps, device) -> dict:
             samples = sample_scan(torch.from_numpy(exact).to(device),
                                   torch.tensor(origin, dtype=torch.float32, device=device),
                                   cfg.sampling, gen)
-            field.octree.allocate(samples.points[samples.kind == SURFACE])
+            surface = samples.points[samples.kind == SURFACE]
+            field.octree.allocate(surface)
+            field.octree.add_support(surface)  # as the trainer counts its samples
         fields["analytic"] = field
     return fields, info
 

@@ -487,8 +487,9 @@ def _select_rows(items) -> list[str]:
     return [n for n in ORDER if n in chosen]
 
 
-def _previous_rows(out: Path, names: list[str], simulated: bool) -> dict[str, dict]:
-    """The rows ``names`` of the previous run's quality.json in ``out`` (for ``--reuse``)."""
+def _previous_rows(out: Path, names: list[str], simulated: bool, settings: dict) -> dict[str, dict]:
+    """The rows ``names`` of the previous run's quality.json in ``out`` (for ``--reuse``); refused
+    when that run used other ``settings`` (the keys of :func:`_run_settings`)."""
     if not names:
         return {}
     if simulated:
@@ -496,14 +497,26 @@ def _previous_rows(out: Path, names: list[str], simulated: bool) -> dict[str, di
                          "belong to it")
     path = out / "quality.json"
     try:
-        old = {r["name"]: r for r in json.loads(path.read_text())["rows"]}
+        previous = json.loads(path.read_text())
+        old = {r["name"]: r for r in previous["rows"]}
     except (OSError, ValueError, KeyError) as exc:
         raise SystemExit(f"--reuse: cannot read the previous rows from {path}: {exc}")
+    differ = {k: (previous["settings"].get(k), v) for k, v in settings.items()
+              if previous["settings"].get(k) != v}
+    if differ:
+        raise SystemExit("--reuse: the previous run used other settings (previous, now): "
+                         + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in differ.items()))
     missing = [n for n in names if n not in old or old[n].get("skipped")
                or not (out / "rows" / n / "mesh.ply").exists()]
     if missing:
         raise SystemExit(f"--reuse: no previous mesh for row(s) {' '.join(missing)} in {out}")
     return {n: old[n] for n in names}
+
+
+def _run_settings(args, cfg) -> dict:
+    """What a learned or baseline row depends on besides the simulation (quality.json keys)."""
+    return {"steps_per_scan": args.steps, "params": str(args.params), "cpu_small": args.cpu_small,
+            "mesher_resolution_m": cfg.mesher.resolution}
 
 
 def main(argv=None) -> int:
@@ -526,8 +539,8 @@ def main(argv=None) -> int:
     print("TSDF row: ray-based projective TSDF written with numpy on the LiDAR rays "
           "(Open3D is not in the project's requirements)")
 
-    reuse = _select_rows(args.reuse) if args.reuse else []
-    previous = _previous_rows(out, reuse, simulated)
+    reuse = [n for n in (_select_rows(args.reuse) if args.reuse else []) if n in names]
+    previous = _previous_rows(out, reuse, simulated, _run_settings(args, cfg))
     meshes: dict[str, trimesh.Trimesh] = {}
     rows: dict[str, dict] = {}
     for name in names:
@@ -636,9 +649,8 @@ def main(argv=None) -> int:
           f"total {total_s:.1f} s")
 
     settings = {"frames": args.frames, "seed": args.seed, "noise_m": args.noise, "beams": args.beams,
-                "columns": args.columns, "steps_per_scan": args.steps, "params": str(args.params),
-                "cpu_small": args.cpu_small, "cpu_small_overrides": CPU_SMALL if args.cpu_small else [],
-                "mesher_resolution_m": cfg.mesher.resolution, "eval": ecfg.to_dict(),
+                "columns": args.columns, **_run_settings(args, cfg),
+                "cpu_small_overrides": CPU_SMALL if args.cpu_small else [], "eval": ecfg.to_dict(),
                 "common_region_voxel_m": region.voxel, "common_region_voxels": int(len(region.codes))}
     md = ["# Reconstruction quality on a simulated street", "",
           f"Street seed {args.seed}, {args.frames} scans ({args.beams} beams x {args.columns} columns), "

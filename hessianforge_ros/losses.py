@@ -17,7 +17,7 @@ The biharmonic operator lap^2 u = sum_ij d^4 u / dx_i^2 dx_j^2 is computed two w
 
 What the term can see (measured, see the README): features interpolated trilinearly are harmonic
 inside every cell (linear in each coordinate, so d^2 f / dx_i^2 = 0), and the autograd Laplacian of
-u = g(f(x)) is sum_i g''(f) |df/dx_i|^2. It reads the decoder's curvature, not the corner-to-corner
+u = g(f(x)) is sum_i (df/dx_i)^T g''(f) (df/dx_i), g'' the decoder's Hessian. It reads the decoder's curvature, not the corner-to-corner
 feature variation that makes the zero set bumpy (that roughness sits in gradient jumps on cell
 faces, which pointwise autograd never evaluates). Lowering the energy therefore means straightening
 the decoder or shrinking |df/dx|, i.e. flattening the field, which is what large weights do.

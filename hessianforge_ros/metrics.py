@@ -309,6 +309,10 @@ class VoxelRegion:
     codes: np.ndarray
     margin: float = 0.05
 
+    def __post_init__(self):
+        if not 0 <= self.margin < self.voxel / 2:
+            raise ValueError(f"margin must be in [0, voxel / 2), got {self.margin} for voxel {self.voxel}")
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: which of the ``(N, 3)`` points (m) lie within ``margin`` of an occupied voxel."""
         index, keys = _voxels_near(points, self.voxel, self.margin)

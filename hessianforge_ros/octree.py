@@ -132,7 +132,7 @@ class FeatureOctree(nn.Module):
 
     def add_support(self, points: torch.Tensor) -> None:
         """Count each of ``points`` (N,3) in the support of its leaf (points outside are ignored)."""
-        leaf_ijk, _ = self._cell(points.detach().to(self.device_), 0)
+        leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)  # as allocate
         codes = morton.encode(leaf_ijk)
         pos = torch.searchsorted(self.leaves.keys, codes).clamp_(max=max(len(self.leaves) - 1, 0))
         found = self.leaves.keys[pos] == codes if len(self.leaves) else torch.zeros_like(codes, dtype=torch.bool)
@@ -141,7 +141,7 @@ class FeatureOctree(nn.Module):
     # ------------------------------------------------------------------ queries
     def support(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) int64: training samples counted in the point's leaf (0 outside the map)."""
-        leaf_ijk, _ = self._cell(points.detach().to(self.device_), 0)
+        leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
         return self.leaves.find(morton.encode(leaf_ijk))[0]
 
     def inside(self, points: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,7 @@ along the ray, o + t*d, gets the projective signed distance label r - t (metres)
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -44,19 +45,22 @@ def valid_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig) 
 
 
 def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
-                 steps: int = 5) -> torch.Tensor:
+                 spacing: float) -> torch.Tensor:
     """Points along every valid ray within +-2 sigma of its hit: where the scan puts surface.
 
     The octree is allocated over these, not only over the training samples, so that every
     measured hit (not just the ``rays_per_scan`` drawn for training) gets feature nodes on both
     sides of the surface and the mesher finds the whole observed surface.
 
-    Args: points (N,3) world hits (m); origin (3,) sensor position (m); steps along each ray.
-    Returns: (N' * steps, 3) world points (m), N' the valid hits.
+    Args: points (N,3) world hits (m); origin (3,) sensor position (m); spacing (m): the largest
+    gap between band points along a ray (a quarter leaf: a ray then misses only leaves it clips
+    at a corner, under 0.5 % of the band).
+    Returns: (N' * S, 3) world points (m), N' the valid hits, S >= 5 points per ray.
     """
     hits = points[valid_rays(points, origin, cfg)]
     ray = hits - origin
     d = ray / torch.linalg.norm(ray, dim=-1, keepdim=True)
+    steps = max(5, math.ceil(4.0 * cfg.surface_sigma / spacing) + 1)
     t = torch.linspace(-2.0, 2.0, steps, device=points.device) * cfg.surface_sigma  # (S,)
     return (hits[:, None, :] + d[:, None, :] * t[None, :, None]).reshape(-1, 3)
 

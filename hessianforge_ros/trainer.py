@@ -71,7 +71,7 @@ class Trainer:
         pts = as_tensor(points_world, self.device)
         org = as_tensor(origin, self.device).reshape(3)
         samples = sample_scan(pts, org, self.cfg.sampling, self.generator)
-        band = surface_band(pts, org, self.cfg.sampling)
+        band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
         with self.lock:
             replaced = self.field.octree.allocate(torch.cat([band, samples.points[samples.kind == SURFACE]]))
             self._carry_optimizer_state(replaced)

@@ -119,5 +119,8 @@ def test_leaves_count_their_training_samples_and_keep_the_count_in_state():
     assert tree.support(pts).tolist() == [3, 3, 1, 0]
     again = FeatureOctree.from_state(tree.state())
     assert again.support(pts).tolist() == [3, 3, 1, 0]
+    old_map = tree.state()
+    del old_map["leaf_support"]  # a map saved before leaves counted samples: all were sampled
+    assert FeatureOctree.from_state(old_map).support(pts).tolist() == [1, 1, 1, 0]
     tree.allocate(torch.tensor([[-3.0, 0.0, 0.0]]))  # growth keeps the counts with their leaves
     assert tree.support(torch.cat([pts, torch.tensor([[-3.0, 0.0, 0.0]])])).tolist() == [3, 3, 1, 0, 0]

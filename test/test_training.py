@@ -127,5 +127,9 @@ def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays():
     ray = hits - torch.from_numpy(origin.astype(np.float32))
     valid = ray.norm(dim=1) > tr.cfg.sampling.min_range
     d = ray / ray.norm(dim=1, keepdim=True)
-    for offset in (-0.1, 0.0, 0.1):  # m along the ray, within the +-2 sigma band
-        assert tr.field.octree.inside(hits[valid] + offset * d[valid]).all()
+    sigma = tr.cfg.sampling.surface_sigma
+    offset = (torch.rand(int(valid.sum()), 1) * 4.0 - 2.0) * sigma  # anywhere in the +-2 sigma band
+    covered = tr.field.octree.inside(hits[valid] + offset * d[valid]).float().mean()
+    # band points lie a quarter leaf apart; between two of them a ray may clip the corner of
+    # a leaf that neither falls in, so coverage of the continuous band is nearly, not exactly, full
+    assert covered > 0.995, covered
