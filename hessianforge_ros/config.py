@@ -101,6 +101,8 @@ class TrainerConfig:
     learning_rate: float = _f(0.01, "Adam learning rate for features and decoder", min=0.0,
                               min_exclusive=True)
     decoder_weight_decay: float = _f(0.0, "L2 decay on decoder weights", min=0.0)
+    max_grad_norm: float = _f(10.0, "clip the gradient's total norm to this before each step (0: off); "
+                                    "steady-state norms are 1-3, a Hessian-term blow-up reached 1e10", min=0.0)
     device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])
     torch_threads: int = _f(1, "torch intra-op threads (0 leaves torch's default)", min=0)
     seed: int = _f(0, "random seed", min=0)

@@ -31,6 +31,7 @@ class TrainStats:
     scans: int = 0
     steps: int = 0
     train_seconds: float = 0.0
+    last_grad_norm: float = 0.0  # total gradient norm of the last step, before clipping
     last_losses: dict = field(default_factory=dict)
 
     def steps_per_second(self) -> float:
@@ -95,6 +96,9 @@ class Trainer:
                     state[key] = grown
                 self.optimizer.state[new] = state
 
+    def _parameters(self) -> list[torch.nn.Parameter]:
+        return [p for group in self.optimizer.param_groups for p in group["params"]]
+
     # ------------------------------------------------------------------ optimisation
     def _batch(self) -> Samples:
         b = self.cfg.trainer.batch_size
@@ -135,6 +139,11 @@ class Trainer:
             terms = self.losses(self._batch())
             self.optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
+            if self.cfg.trainer.max_grad_norm > 0:
+                # Adam is scale-free: one spike of 1e10 would move every weight by ~3 lr and
+                # swamp its second moments for ~1000 steps; clipping bounds the spike's weight
+                self.stats.last_grad_norm = float(torch.nn.utils.clip_grad_norm_(
+                    self._parameters(), self.cfg.trainer.max_grad_norm))
             self.optimizer.step()
             self.stats.steps += 1
             self.stats.train_seconds += time.perf_counter() - t0

@@ -133,3 +133,17 @@ def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays():
     # band points lie a quarter leaf apart; between two of them a ray may clip the corner of
     # a leaf that neither falls in, so coverage of the continuous band is nearly, not exactly, full
     assert covered > 0.995, covered
+
+
+def test_gradient_spikes_are_clipped_before_the_optimiser_step():
+    # A blow-up of the Hessian term once produced a gradient norm of 1e10; Adam, being scale-free,
+    # would have moved every weight by ~3 lr. The step must clip the total norm first.
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.max_grad_norm": 1.0}))
+    origin = TRAJECTORY[2]
+    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(3), max_range=8.0)
+    tr.add_scan(noisy, origin)
+    tr.cfg.loss.bce_weight = 1e8  # a loss 1e8 times too large: an exploding term
+    tr.step()
+    assert tr.stats.last_grad_norm > 1e3
+    total = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in tr._parameters() if p.grad is not None]))
+    assert float(total) <= 1.0 + 1e-4
