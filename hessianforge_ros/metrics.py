@@ -383,12 +383,11 @@ def common_region(point_sets: Sequence[np.ndarray], voxel: float = 0.25,
         raise ValueError("common_region needs at least one point set")
     if not voxel > 0:
         raise ValueError(f"voxel must be > 0, got {voxel}")
-    if not 0 <= margin < voxel / 2:
-        raise ValueError(f"margin must be in [0, voxel / 2), got {margin}")
+    empty = VoxelRegion(voxel, np.zeros(3, np.int64), np.ones(3, np.int64), np.zeros(0, np.int64),
+                        margin)  # also validates the margin before any work
     keys = [_voxels_near(p, voxel, margin)[1] for p in point_sets]
     if any(len(k) == 0 for k in keys):
-        lo, dims, codes = np.zeros(3, np.int64), np.ones(3, np.int64), np.zeros(0, np.int64)
-        return VoxelRegion(voxel, lo, dims, codes, margin)
+        return empty
     lo = np.min([k.min(axis=0) for k in keys], axis=0)
     dims = np.max([k.max(axis=0) for k in keys], axis=0) - lo + 1
     codes = np.unique(_encode(keys[0], lo, dims))

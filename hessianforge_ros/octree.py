@@ -35,14 +35,25 @@ class SortedKeys:
     def __len__(self) -> int:
         return int(self.keys.numel())
 
-    def find(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(M,) keys -> (values (M,) with 0 where absent, found (M,) bool)."""
+    def locate(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(M,) keys -> (positions (M,) in ``keys``, meaningful where found, found (M,) bool)."""
         if len(self) == 0:
             zeros = torch.zeros_like(query)
             return zeros, torch.zeros(query.shape, dtype=torch.bool, device=query.device)
         pos = torch.searchsorted(self.keys, query).clamp_(max=len(self) - 1)
-        found = self.keys[pos] == query
+        return pos, self.keys[pos] == query
+
+    def find(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(M,) keys -> (values (M,) with 0 where absent, found (M,) bool)."""
+        pos, found = self.locate(query)
+        if len(self) == 0:
+            return pos, found
         return torch.where(found, self.values[pos], torch.zeros_like(query)), found
+
+    def add(self, query: torch.Tensor) -> None:
+        """Add 1 to the value of each present key of ``query`` (M,), once per occurrence."""
+        pos, found = self.locate(query)
+        self.values.index_add_(0, pos[found], torch.ones_like(pos[found]))
 
     def missing(self, candidates: torch.Tensor) -> torch.Tensor:
         """Unique candidates not yet in the set, sorted."""
@@ -91,6 +102,11 @@ class FeatureOctree(nn.Module):
         base = torch.floor(g)
         return base.to(torch.int64), g - base
 
+    def _leaf_codes(self, points: torch.Tensor) -> torch.Tensor:
+        """(N,3) metres -> (N,) Morton codes of the leaves holding them (float32, as allocated)."""
+        leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
+        return morton.encode(leaf_ijk)
+
     # ------------------------------------------------------------------ allocation
     def allocate(self, points: torch.Tensor) -> dict[int, tuple[torch.Parameter, torch.Parameter]]:
         """Allocate every node (at every level) containing one of ``points`` (N,3).
@@ -98,10 +114,8 @@ class FeatureOctree(nn.Module):
         Returns ``{level: (old_parameter, new_parameter)}`` for the levels whose feature matrix was
         replaced by a larger one, so an optimiser can carry its state over (see ``trainer``).
         """
-        points = points.detach().to(self.device_, torch.float32)
         replaced = {}
-        leaf_ijk, _ = self._cell(points, 0)
-        leaf_codes = torch.unique(morton.encode(leaf_ijk))  # 1-D unique: far cheaper than rows
+        leaf_codes = torch.unique(self._leaf_codes(points))  # 1-D unique: far cheaper than rows
         new_leaves = self.leaves.missing(leaf_codes)
         if new_leaves.numel():
             self.leaves.insert(new_leaves, torch.zeros_like(new_leaves))
@@ -132,22 +146,16 @@ class FeatureOctree(nn.Module):
 
     def add_support(self, points: torch.Tensor) -> None:
         """Count each of ``points`` (N,3) in the support of its leaf (points outside are ignored)."""
-        leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)  # as allocate
-        codes = morton.encode(leaf_ijk)
-        pos = torch.searchsorted(self.leaves.keys, codes).clamp_(max=max(len(self.leaves) - 1, 0))
-        found = self.leaves.keys[pos] == codes if len(self.leaves) else torch.zeros_like(codes, dtype=torch.bool)
-        self.leaves.values.index_add_(0, pos[found], torch.ones_like(pos[found]))
+        self.leaves.add(self._leaf_codes(points))
 
     # ------------------------------------------------------------------ queries
     def support(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) int64: training samples counted in the point's leaf (0 outside the map)."""
-        leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
-        return self.leaves.find(morton.encode(leaf_ijk))[0]
+        return self.leaves.find(self._leaf_codes(points))[0]
 
     def inside(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) bool: the point's leaf node is allocated."""
-        leaf_ijk, _ = self._cell(points.detach(), 0)
-        return self.leaves.find(morton.encode(leaf_ijk))[1]
+        return self.leaves.find(self._leaf_codes(points))[1]
 
     def _weights(self, frac: torch.Tensor) -> torch.Tensor:
         """(N,3) position in the node -> (N,8) corner weights (trilinear, or smoothstep-eased)."""

@@ -73,10 +73,11 @@ class Trainer:
         org = as_tensor(origin, self.device).reshape(3)
         samples = sample_scan(pts, org, self.cfg.sampling, self.generator)
         band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
+        surface = samples.points[samples.kind == SURFACE]
         with self.lock:
-            replaced = self.field.octree.allocate(torch.cat([band, samples.points[samples.kind == SURFACE]]))
+            replaced = self.field.octree.allocate(torch.cat([band, surface]))
             self._carry_optimizer_state(replaced)
-            self.field.octree.add_support(samples.points[samples.kind == SURFACE])
+            self.field.octree.add_support(surface)
             samples = samples.select(self.field.octree.inside(samples.points))
             self.current = samples
             self.replay.add(samples)
