@@ -32,6 +32,7 @@ class TrainStats:
     steps: int = 0
     train_seconds: float = 0.0
     last_grad_norm: float = 0.0  # total gradient norm of the last step, before clipping
+    hessian_grad_scale: float = 1.0  # factor applied to the Hessian term's gradient in the last step
     last_losses: dict = field(default_factory=dict)
 
     def steps_per_second(self) -> float:
@@ -139,7 +140,7 @@ class Trainer:
             t0 = time.perf_counter()
             terms = self.losses(self._batch())
             self.optimizer.zero_grad(set_to_none=True)
-            terms["total"].backward()
+            self._backward(terms)
             if self.cfg.trainer.max_grad_norm > 0:
                 # Adam is scale-free: one spike of 1e10 would move every weight by ~3 lr and
                 # swamp its second moments for ~1000 steps; clipping bounds the spike's weight
@@ -150,6 +151,36 @@ class Trainer:
             self.stats.train_seconds += time.perf_counter() - t0
             self.stats.last_losses = {k: float(v.detach()) for k, v in terms.items()}
             return self.stats.last_losses
+
+    def _backward(self, terms: dict[str, torch.Tensor]) -> None:
+        """Gradients of the total loss into .grad, the Hessian term's share bounded.
+
+        The biharmonic residual reaches the decoder's weights through fourth derivatives; its
+        gradient there is a fifth to a third of the data terms' in steady state, and Adam follows
+        it at full step size, so the decoder drifts until the residual grows, which grows the
+        gradient (measured: BCE 0.53 -> 1e3 within two scans). Scaling the term's gradient to at
+        most ``trainer.hessian_grad_ratio`` times the data terms' norm keeps it a regulariser:
+        it still decides the direction among fits of similar data loss, it can no longer
+        outweigh the data.
+        """
+        ratio = self.cfg.trainer.hessian_grad_ratio
+        if "hessian" not in terms or ratio <= 0:
+            terms["total"].backward()
+            self.stats.hessian_grad_scale = 1.0
+            return
+        params = self._parameters()
+        data = sum(v for k, v in terms.items() if k not in ("hessian", "total"))
+        g_data = torch.autograd.grad(data, params, allow_unused=True)
+        g_hess = torch.autograd.grad(terms["hessian"], params, allow_unused=True)
+        norm = lambda grads: torch.sqrt(sum((g.detach() ** 2).sum() for g in grads if g is not None))
+        n_data, n_hess = norm(g_data), norm(g_hess)
+        scale = float(torch.clamp(ratio * n_data / (n_hess + 1e-30), max=1.0))
+        self.stats.hessian_grad_scale = scale
+        for p, gd, gh in zip(params, g_data, g_hess):
+            if gd is None and gh is None:
+                continue
+            g = torch.zeros_like(p) if gd is None else gd
+            p.grad = g if gh is None else g + scale * gh
 
     def train_scan(self, points_world, origin, steps: int | None = None) -> dict[str, float]:
         """add_scan, then ``steps`` (default: trainer.steps_per_scan) optimiser steps."""
