@@ -147,3 +147,40 @@ def test_gradient_spikes_are_clipped_before_the_optimiser_step():
     assert tr.stats.last_grad_norm > 1e3
     total = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in tr._parameters() if p.grad is not None]))
     assert float(total) <= 1.0 + 1e-4
+
+
+def _split_gradients(tr: Trainer) -> tuple[list, list, torch.Tensor]:
+    """The data terms' and the Hessian term's gradients of one batch, each on its own."""
+    torch.manual_seed(5)
+    terms = tr.losses(tr._batch())
+    params = tr._parameters()
+    data = sum(v for k, v in terms.items() if k not in ("hessian", "total"))
+    g_data = torch.autograd.grad(data, params, allow_unused=True, retain_graph=True)
+    g_hess = torch.autograd.grad(terms["hessian"], params, allow_unused=True, retain_graph=True)
+    return list(g_data), list(g_hess), terms
+
+
+def _norm(grads) -> float:
+    return float(torch.sqrt(sum((g ** 2).sum() for g in grads if g is not None)))
+
+
+@pytest.mark.parametrize("weight, bounded", [(1e-2, True), (1e-12, False)])
+def test_hessian_gradient_is_bounded_by_a_fraction_of_the_data_gradient(weight, bounded):
+    # The biharmonic residual once fed back through the decoder until the field blew up; its
+    # gradient may steer the fit but never outweigh the data: |g_hess| <= ratio * |g_data|.
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.hessian_grad_ratio": 0.5}))
+    origin = TRAJECTORY[2]
+    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(3), max_range=8.0)
+    tr.train_scan(noisy, origin, steps=30)  # a fitted field has curvature for the term to see
+    tr.cfg.loss.hessian_mode, tr.cfg.loss.hessian_weight = "hybrid", weight
+    g_data, g_hess, terms = _split_gradients(tr)
+    tr.optimizer.zero_grad(set_to_none=True)
+    tr._backward(terms)
+    scale = tr.stats.hessian_grad_scale
+    expected = 0.5 * _norm(g_data) / _norm(g_hess) if bounded else 1.0
+    assert (expected < 1.0) == bounded
+    assert scale == pytest.approx(expected, rel=1e-4)
+    for p, gd, gh in zip(tr._parameters(), g_data, g_hess):
+        if gd is not None or gh is not None:
+            want = (0 if gd is None else gd) + (0 if gh is None else scale * gh)
+            torch.testing.assert_close(p.grad, torch.as_tensor(want).expand_as(p), rtol=1e-4, atol=1e-9)
