@@ -159,9 +159,9 @@ class Trainer:
         gradient there is a fifth to a third of the data terms' in steady state, and Adam follows
         it at full step size, so the decoder drifts until the residual grows, which grows the
         gradient (measured: BCE 0.53 -> 1e3 within two scans). Scaling the term's gradient to at
-        most ``trainer.hessian_grad_ratio`` times the data terms' norm keeps it a regulariser:
-        it still decides the direction among fits of similar data loss, it can no longer
-        outweigh the data.
+        most ``trainer.hessian_grad_ratio`` times the data terms' norm stopped that runaway. It
+        bounds the term's norm, not Adam's per-coordinate steps, so weaker episodes still occur
+        on long runs (README, known limits).
         """
         ratio = self.cfg.trainer.hessian_grad_ratio
         if "hessian" not in terms or ratio <= 0:
