@@ -172,8 +172,8 @@ class Trainer:
         data = sum(v for k, v in terms.items() if k not in ("hessian", "total"))
         g_data = torch.autograd.grad(data, params, allow_unused=True)
         g_hess = torch.autograd.grad(terms["hessian"], params, allow_unused=True)
-        norm = lambda grads: torch.sqrt(sum((g.detach() ** 2).sum() for g in grads if g is not None))
-        n_data, n_hess = norm(g_data), norm(g_hess)
+        n_data, n_hess = (torch.nn.utils.get_total_norm([g for g in grads if g is not None])
+                          for grads in (g_data, g_hess))
         scale = float(torch.clamp(ratio * n_data / (n_hess + 1e-30), max=1.0))
         self.stats.hessian_grad_scale = scale
         for p, gd, gh in zip(params, g_data, g_hess):
