@@ -32,7 +32,7 @@ class TrainStats:
     steps: int = 0
     train_seconds: float = 0.0
     last_grad_norm: float = 0.0  # total gradient norm of the last step, before clipping
-    hessian_clamped: float = 0.0  # share of the Hessian term's gradient entries clamped in the last step
+    hessian_grad_scale: float = 1.0  # factor applied to the Hessian term's gradient in the last step
     last_losses: dict = field(default_factory=dict)
 
     def steps_per_second(self) -> float:
@@ -153,48 +153,34 @@ class Trainer:
             return self.stats.last_losses
 
     def _backward(self, terms: dict[str, torch.Tensor]) -> None:
-        """Gradients of the total loss into .grad, the Hessian term's share bounded per weight.
+        """Gradients of the total loss into .grad, the Hessian term's share bounded.
 
-        The biharmonic residual reaches the decoder's weights through fourth derivatives, and
-        Adam, being scale-free per weight, follows even a small but persistent gradient of it at
-        full step size: the decoder drifts, the residual grows, and so does its gradient
-        (measured: BCE 0.53 -> 1e3 within two scans). Bounding the term's total norm against the
-        data terms' does not stop it (a weight the data barely moves still takes full steps), so
-        each entry of the term's gradient is clamped to +-``trainer.hessian_grad_ratio`` times
-        Adam's running RMS gradient of that weight: the term's share of any weight's step is then
-        at most about that ratio of the learning rate. Weights without history (the first step,
-        freshly allocated features) get no Hessian gradient until the data has moved them.
+        The biharmonic residual reaches the decoder's weights through fourth derivatives; its
+        gradient there is a fifth to a third of the data terms' in steady state, and Adam follows
+        it at full step size, so the decoder drifts until the residual grows, which grows the
+        gradient (measured: BCE 0.53 -> 1e3 within two scans). Scaling the term's gradient to at
+        most ``trainer.hessian_grad_ratio`` times the data terms' norm stopped that runaway. It
+        bounds the term's norm, not Adam's per-coordinate steps, so weaker episodes still occur
+        on long runs (README, known limits).
         """
         ratio = self.cfg.trainer.hessian_grad_ratio
         if "hessian" not in terms or ratio <= 0:
             terms["total"].backward()
-            self.stats.hessian_clamped = 0.0
+            self.stats.hessian_grad_scale = 1.0
             return
         params = self._parameters()
         data = sum(v for k, v in terms.items() if k not in ("hessian", "total"))
         g_data = torch.autograd.grad(data, params, allow_unused=True)
         g_hess = torch.autograd.grad(terms["hessian"], params, allow_unused=True)
-        clamped, entries = 0, 0
+        n_data, n_hess = (torch.nn.utils.get_total_norm([g for g in grads if g is not None])
+                          for grads in (g_data, g_hess))
+        scale = float(torch.clamp(ratio * n_data / (n_hess + 1e-30), max=1.0))
+        self.stats.hessian_grad_scale = scale
         for p, gd, gh in zip(params, g_data, g_hess):
             if gd is None and gh is None:
                 continue
             g = torch.zeros_like(p) if gd is None else gd
-            rms = self._gradient_rms(p) if gh is not None else None
-            if rms is not None:
-                bound = ratio * rms
-                clamped += int((gh.abs() > bound).sum())
-                entries += gh.numel()
-                g = g + torch.clamp(gh, -bound, bound)
-            p.grad = g
-        self.stats.hessian_clamped = clamped / max(entries, 1)
-
-    def _gradient_rms(self, p: torch.Tensor) -> torch.Tensor | None:
-        """Adam's running RMS of p's gradient (bias-corrected second moment), None before p's first step."""
-        state = self.optimizer.state.get(p)
-        if not state or "exp_avg_sq" not in state:
-            return None
-        beta2 = self.optimizer.defaults["betas"][1]
-        return (state["exp_avg_sq"] / (1.0 - beta2 ** float(state["step"]))).sqrt()
+            p.grad = g if gh is None else g + scale * gh
 
     def train_scan(self, points_world, origin, steps: int | None = None) -> dict[str, float]:
         """add_scan, then ``steps`` (default: trainer.steps_per_scan) optimiser steps."""

@@ -160,30 +160,27 @@ def _split_gradients(tr: Trainer) -> tuple[list, list, torch.Tensor]:
     return list(g_data), list(g_hess), terms
 
 
-@pytest.mark.parametrize("weight, clamps", [(1e-2, True), (1e-12, False)])
-def test_hessian_gradient_is_clamped_per_weight_against_adams_rms(weight, clamps):
-    # The biharmonic residual once fed back through the decoder until the field blew up; Adam
-    # is scale-free per weight, so each entry of the term's gradient is clamped to
-    # +-ratio * (Adam's running RMS gradient of that weight), the data gradient left as it is.
-    ratio = 0.1
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.hessian_grad_ratio": ratio}))
+def _norm(grads) -> float:
+    return float(torch.sqrt(sum((g ** 2).sum() for g in grads if g is not None)))
+
+
+@pytest.mark.parametrize("weight, bounded", [(1e-2, True), (1e-12, False)])
+def test_hessian_gradient_is_bounded_by_a_fraction_of_the_data_gradient(weight, bounded):
+    # The biharmonic residual once fed back through the decoder until the field blew up; its
+    # gradient may steer the fit but never outweigh the data: |g_hess| <= ratio * |g_data|.
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.hessian_grad_ratio": 0.5}))
     origin = TRAJECTORY[2]
     noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(3), max_range=8.0)
-    tr.train_scan(noisy, origin, steps=30)  # a fitted field, and Adam moments for every weight
+    tr.train_scan(noisy, origin, steps=30)  # a fitted field has curvature for the term to see
     tr.cfg.loss.hessian_mode, tr.cfg.loss.hessian_weight = "hybrid", weight
     g_data, g_hess, terms = _split_gradients(tr)
     tr.optimizer.zero_grad(set_to_none=True)
     tr._backward(terms)
-    beta2 = tr.optimizer.defaults["betas"][1]
-    n_clamped = 0
+    scale = tr.stats.hessian_grad_scale
+    expected = 0.5 * _norm(g_data) / _norm(g_hess) if bounded else 1.0
+    assert (expected < 1.0) == bounded
+    assert scale == pytest.approx(expected, rel=1e-4)
     for p, gd, gh in zip(tr._parameters(), g_data, g_hess):
-        if gh is None:  # e.g. the output bias: no derivative of u depends on it
-            torch.testing.assert_close(p.grad, gd)
-            continue
-        state = tr.optimizer.state[p]
-        bound = ratio * (state["exp_avg_sq"] / (1 - beta2 ** float(state["step"]))).sqrt()
-        n_clamped += int((gh.abs() > bound).sum())
-        torch.testing.assert_close(p.grad, gd + torch.minimum(torch.maximum(gh, -bound), bound),
-                                   rtol=1e-4, atol=1e-9)
-    assert (n_clamped > 0) == clamps
-    assert (tr.stats.hessian_clamped > 0) == clamps
+        if gd is not None or gh is not None:
+            want = (0 if gd is None else gd) + (0 if gh is None else scale * gh)
+            torch.testing.assert_close(p.grad, torch.as_tensor(want).expand_as(p), rtol=1e-4, atol=1e-9)
