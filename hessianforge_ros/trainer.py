@@ -34,6 +34,12 @@ class TrainStats:
     last_grad_norm: float = 0.0  # total gradient norm of the last step, before clipping
     hessian_grad_scale: float = 1.0  # factor applied to the Hessian term's gradient in the last step
     last_losses: dict = field(default_factory=dict)
+    scan_max: dict = field(default_factory=dict)  # per term (and grad_norm): maximum since the last scan was added
+
+    def record(self, losses: dict[str, float]) -> None:
+        """Fold one step's losses and gradient norm into ``scan_max``."""
+        for key, value in {**losses, "grad_norm": self.last_grad_norm}.items():
+            self.scan_max[key] = max(self.scan_max.get(key, value), value)
 
     def steps_per_second(self) -> float:
         return self.steps / self.train_seconds if self.train_seconds > 0 else 0.0
@@ -83,6 +89,7 @@ class Trainer:
             self.current = samples
             self.replay.add(samples)
             self.stats.scans += 1
+            self.stats.scan_max = {}
         return len(samples)
 
     def _carry_optimizer_state(self, replaced: dict) -> None:
@@ -150,6 +157,7 @@ class Trainer:
             self.stats.steps += 1
             self.stats.train_seconds += time.perf_counter() - t0
             self.stats.last_losses = {k: float(v.detach()) for k, v in terms.items()}
+            self.stats.record(self.stats.last_losses)
             return self.stats.last_losses
 
     def _backward(self, terms: dict[str, torch.Tensor]) -> None:

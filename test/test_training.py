@@ -184,3 +184,25 @@ def test_hessian_gradient_is_bounded_by_a_fraction_of_the_data_gradient(weight, 
         if gd is not None or gh is not None:
             want = (0 if gd is None else gd) + (0 if gh is None else scale * gh)
             torch.testing.assert_close(p.grad, torch.as_tensor(want).expand_as(p), rtol=1e-4, atol=1e-9)
+
+
+def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
+    # run.json keeps, per scan, the largest value of each loss term over its steps: the record
+    # that shows a diverging run without a hand-made log.
+    import json
+    from hessianforge_ros.tools import map as map_tool, simulate
+    sim = tmp_path / "sim"
+    assert simulate.main(["--frames", "3", "--beams", "16", "--columns", "256", "--out", str(sim)]) == 0
+    out = tmp_path / "map"
+    argv = [str(sim), "--poses", "gt", "--out", str(out), "--steps", "4", "--no-refine",
+            "--set", "decoder.hidden_dim=16", "--set", "decoder.latent_dim=4",
+            "--set", "sampling.rays_per_scan=2000", "--set", "trainer.batch_size=512",
+            "--set", "loss.hessian_samples=16"]
+    assert map_tool.main(argv) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["scans"] == 3 and run["steps"] == 12
+    maxima = run["scan_loss_max"]
+    assert {"bce", "eikonal", "total", "grad_norm"} <= set(maxima)
+    assert all(len(v) == 3 for v in maxima.values())
+    assert all(b > 0 for b in maxima["bce"]) and maxima["total"][0] >= maxima["bce"][0]
+    assert len((out / "poses.txt").read_text().splitlines()) == 3 and (out / "mesh.ply").stat().st_size > 0

@@ -1,7 +1,8 @@
 """``map``: offline reconstruction of a KITTI-layout folder or a rosbag2 with the node's engine.
 
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
-DIR/run.json (timings, peak memory, settings). With ``--poses odometry`` the scans are posed by
+DIR/run.json (timings, peak memory, settings, and per scan the maximum of each loss term and of the
+gradient norm over its steps: a diverging run shows there). With ``--poses odometry`` the scans are posed by
 KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame (the first
 scan's pose) is anchored to the ground truth interpolated at that pose's time, so mesh and poses land
 in the dataset's world frame (for evaluation).
@@ -122,6 +123,7 @@ def main(argv=None) -> int:
         mapper = Mapper(cfg, use_odometry=args.poses == "odometry")
         t0 = time.perf_counter()
         gt_track, n = [], 0
+        scan_max: dict[str, list] = {}  # per loss term: its maximum over each scan's steps
         timing = {"odometry_s": 0.0, "training_s": 0.0}
         for scan in tqdm(scans, total=total, desc="map", unit="scan"):
             pose = None
@@ -135,6 +137,9 @@ def main(argv=None) -> int:
                 gt_track.append((scan.stamp, scan.gt_pose))
             t2 = time.perf_counter()
             mapper.integrate(world, pose[:3, 3], args.steps)
+            maxima = mapper.trainer.stats.scan_max
+            for key in sorted(set(scan_max) | set(maxima)):
+                scan_max.setdefault(key, [None] * n).append(maxima.get(key))
             timing["odometry_s"] += t2 - t1
             timing["training_s"] += time.perf_counter() - t2
             n += 1
@@ -167,6 +172,7 @@ def main(argv=None) -> int:
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "octree_mb": mapper.trainer.field.octree.memory_bytes() / 2**20,
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
+        "scan_loss_max": scan_max,
         "settings": to_flat(cfg),
     }
     atomic.write_text(args.out / "run.json", json.dumps(run, indent=2) + "\n")
