@@ -344,7 +344,22 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.
     run = json.loads((row_dir / "run.json").read_text())
     mesh = metrics.load_mesh(row_dir / "mesh.ply")
     return mesh, {"map_args": argv[1:], "timing": run.get("timing"), "steps": run.get("steps"),
-                  "octree_mb": run.get("octree_mb")}
+                  "octree_mb": run.get("octree_mb"), "training": training_health(run)}
+
+
+def training_health(run: dict) -> dict:
+    """The largest per-scan BCE and gradient norm of a ``map`` run, the first tenth of the scans
+    (the field's start-up) left out: a diverging run stands out here (steady BCE ~0.53)."""
+    maxima = run.get("scan_loss_max") or {}
+    bce = maxima.get("bce") or []
+    start = len(bce) // 10
+    tail = [(v, i) for i, v in enumerate(bce) if i >= start and v is not None]
+    if not tail:
+        return {}
+    worst, at = max(tail)
+    norms = [v for v in (maxima.get("grad_norm") or [])[start:] if v is not None]
+    return {"bce_max": worst, "bce_max_scan": at, "grad_norm_max": max(norms) if norms else None,
+            "from_scan": start}
 
 
 def refine_row(hessian_mesh: trimesh.Trimesh, cfg, row_dir: Path, hessian_row: dict):
@@ -636,6 +651,12 @@ def main(argv=None) -> int:
     for c in comps:
         verdict = "improved" if c["improved"] else "did NOT improve"
         lines.append(f"- {c['what']}: {_fmt(c['before'], 4)} -> {_fmt(c['after'], 4)}: {verdict}")
+    for r in ordered:
+        health = (r.get("info") or {}).get("training")
+        if health:
+            lines.append(f"- row {r['index']} ({r['label']}) training, from scan {health['from_scan']}: "
+                         f"largest per-scan BCE {health['bce_max']:.3f} (scan {health['bce_max_scan']}), "
+                         f"largest gradient norm before clipping {_fmt(health['grad_norm_max'], 3)}")
     skipped = [f"- row {r['index']} ({r['label']}) skipped: {r['reason']}" for r in ordered if r.get("skipped")]
     skipped += [f"- row {r['index']} ({r['label']}): mesh, time and memory reused from an earlier run "
                 "(`--reuse`)" for r in ordered if r.get("reused")]
