@@ -10,6 +10,7 @@ field, so a mesher thread can work on a consistent copy while training goes on.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -109,9 +110,10 @@ class Trainer:
         return [p for group in self.optimizer.param_groups for p in group["params"]]
 
     # ------------------------------------------------------------------ optimisation
-    def _batch(self) -> Samples:
+    def _batch(self, replay_only: bool = False) -> Samples:
         b = self.cfg.trainer.batch_size
-        n_replay = int(round(b * self.cfg.trainer.replay_fraction)) if len(self.replay) else 0
+        share = 1.0 if replay_only else self.cfg.trainer.replay_fraction
+        n_replay = int(round(b * share)) if len(self.replay) else 0
         cur = self.current
         idx = torch.randint(len(cur), (b - n_replay,), generator=self.generator).to(self.device)
         return Samples.cat([cur.select(idx), self.replay.draw(n_replay, self.generator)])
@@ -139,13 +141,14 @@ class Trainer:
         terms["total"] = sum(terms.values())
         return terms
 
-    def step(self) -> dict[str, float]:
-        """One optimiser step on a mixed batch; returns the loss terms as floats."""
+    def step(self, replay_only: bool = False) -> dict[str, float]:
+        """One optimiser step on a mixed batch (or one drawn from the replay buffer alone);
+        returns the loss terms as floats."""
         with self.lock:
             if self.current is None or len(self.current) == 0:
                 return {}
             t0 = time.perf_counter()
-            terms = self.losses(self._batch())
+            terms = self.losses(self._batch(replay_only))
             self.optimizer.zero_grad(set_to_none=True)
             self._backward(terms)
             if self.cfg.trainer.max_grad_norm > 0:
@@ -196,6 +199,30 @@ class Trainer:
         losses = {}
         for _ in range(self.cfg.trainer.steps_per_scan if steps is None else steps):
             losses = self.step()
+        return losses
+
+    def consolidate(self, steps: int | None = None, progress=None) -> dict[str, float]:
+        """Final steps over the whole map once the scans are in (offline mapping).
+
+        While scans arrive, Adam runs at a constant learning rate and half of every batch comes from
+        the newest scan, so the field keeps a step-to-step jitter and is tuned to the last place
+        seen. These ``steps`` (default: trainer.final_steps) draw batches from the replay buffer
+        alone and decay the learning rate by a cosine to ``final_lr_factor`` of its value, which
+        averages that jitter out; the learning rate is restored afterwards, so mapping can go on.
+        ``progress``, if given, wraps the step range (e.g. tqdm). Returns the last step's losses.
+        """
+        steps = self.cfg.trainer.final_steps if steps is None else steps
+        lr0, end = self.cfg.trainer.learning_rate, self.cfg.trainer.final_lr_factor
+        losses: dict[str, float] = {}
+        try:
+            for i in (progress or iter)(range(steps)):
+                cosine = 0.5 * (1.0 + math.cos(math.pi * i / max(1, steps - 1)))
+                for group in self.optimizer.param_groups:
+                    group["lr"] = lr0 * (end + (1.0 - end) * cosine)
+                losses = self.step(replay_only=True)
+        finally:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr0
         return losses
 
     # ------------------------------------------------------------------ outputs

@@ -206,3 +206,44 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     assert all(len(v) == 3 for v in maxima.values())
     assert all(b > 0 for b in maxima["bce"]) and maxima["total"][0] >= maxima["bce"][0]
     assert len((out / "poses.txt").read_text().splitlines()) == 3 and (out / "mesh.ply").stat().st_size > 0
+
+
+def test_final_steps_decay_the_learning_rate_over_replayed_batches_and_restore_it():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 2,
+                                 "trainer.final_lr_factor": 0.1}))
+    noisy, _ = scenes.scan(TRAJECTORY[0], noise=0.01, rng=np.random.default_rng(4), max_range=8.0)
+    tr.train_scan(noisy, TRAJECTORY[0])
+    lr0, seen = tr.cfg.trainer.learning_rate, []
+    batch = tr._batch
+
+    def recording_batch(replay_only=False):
+        seen.append((tr.optimizer.param_groups[0]["lr"], replay_only))
+        return batch(replay_only)
+    tr._batch = recording_batch
+    tr.consolidate(5)
+    lrs = [lr for lr, _ in seen]
+    assert all(replay_only for _, replay_only in seen) and len(seen) == 5
+    assert lrs[0] == pytest.approx(lr0) and lrs[-1] == pytest.approx(0.1 * lr0)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert all(g["lr"] == lr0 for g in tr.optimizer.param_groups)
+
+
+def test_final_steps_fit_the_surface_better_than_as_many_constant_rate_steps():
+    # the same map finished two ways: 200 more ordinary steps, or 200 final steps
+    errors = {}
+    for finish in ("steps", "final"):
+        tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+        rng = np.random.default_rng(0)
+        exact_all = []
+        for origin in TRAJECTORY:
+            noisy, exact = scenes.scan(origin, noise=0.02, rng=rng, max_range=12.0)
+            exact_all.append(exact)
+            tr.train_scan(noisy, origin)
+        if finish == "final":
+            tr.consolidate(200)
+        else:
+            for _ in range(200):
+                tr.step()
+        errors[finish] = surface_error(tr, dense_region(np.concatenate(exact_all)[::3], TRAJECTORY))
+    print({k: f"{v * 100:.2f} cm" for k, v in errors.items()})
+    assert errors["final"] < errors["steps"]

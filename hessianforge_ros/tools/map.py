@@ -83,7 +83,9 @@ def parse_args(argv):
     p.add_argument("--start", type=int, default=0, help="first scan index (default 0)")
     p.add_argument("--frames", type=int, default=None, help="number of scans (default: all)")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps per scan (default: params)")
-    p.add_argument("--final-steps", type=int, default=0, help="extra steps after the last scan (default 0)")
+    p.add_argument("--final-steps", type=int, default=None,
+                   help="steps over the whole map after the last scan, learning rate decayed "
+                        "(default: trainer.final_steps of the params)")
     p.add_argument("--topic", default=None, help="bag PointCloud2 topic (default: the only one)")
     p.add_argument("--gt-topic", default="/ground_truth", help="bag ground-truth Odometry topic")
     p.add_argument("--no-refine", action="store_true", help="skip the test-time mesh refinement")
@@ -145,8 +147,10 @@ def main(argv=None) -> int:
             n += 1
         if n == 0:
             raise ValueError(f"{args.sequence}: no scans read")
-        for _ in tqdm(range(args.final_steps), desc="final steps", disable=args.final_steps == 0):
-            mapper.trainer.step()
+        t3 = time.perf_counter()
+        mapper.trainer.consolidate(args.final_steps, progress=lambda steps: tqdm(
+            steps, desc="final steps", unit="step", disable=len(steps) == 0))
+        timing["final_s"] = time.perf_counter() - t3
         t3 = time.perf_counter()
         mesh = mapper.full_mesh(refine=False)
         if args.poses == "odometry" and len(gt_track) == n:
