@@ -1,6 +1,7 @@
 # Offline mapping on a CPU (`map`, `make bench-quality`): the demo's narrower MLPs, every ray of a
-# scan sampled for training (coverage: the mesher keeps only leaves that got samples) and more
-# optimiser steps per scan than a live node can afford, and a Hessian weight tuned on the street.
+# scan sampled for training (coverage: the mesher keeps only leaves that got samples), more free-space
+# samples, more optimiser steps per scan than a live node can afford, final steps over the whole map
+# once the scans are in, and a Hessian weight tuned on the street (README, quality figures).
 /**:
   ros__parameters:
     decoder:
@@ -8,6 +9,9 @@
       latent_dim: 16
     sampling:
       rays_per_scan: 131072
+      # ~5 % of free samples land in the octree (the rest are dropped): 32 per ray carve the free
+      # side of edges that surface samples behind nearby hits inflate (30 scans: C-L1 -3 %)
+      free_samples: 32
       max_range: 40.0
     loss:
       hessian_samples: 64
@@ -18,5 +22,9 @@
       steps_per_scan: 40
       batch_size: 2048
       torch_threads: 1
+      # the term's gradient at most a tenth of the data's: 100 scans without a loss episode (0.5 had some)
+      hessian_grad_ratio: 0.1
+      # 400 final steps on 30 scans: C-L1 -6 %, flat ground 20 % smoother; 1000 for the 100-scan street
+      final_steps: 1000
     mesher:
       resolution: 0.1

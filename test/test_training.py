@@ -194,13 +194,13 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     sim = tmp_path / "sim"
     assert simulate.main(["--frames", "3", "--beams", "16", "--columns", "256", "--out", str(sim)]) == 0
     out = tmp_path / "map"
-    argv = [str(sim), "--poses", "gt", "--out", str(out), "--steps", "4", "--no-refine",
+    argv = [str(sim), "--poses", "gt", "--out", str(out), "--steps", "4", "--final-steps", "3", "--no-refine",
             "--set", "decoder.hidden_dim=16", "--set", "decoder.latent_dim=4",
             "--set", "sampling.rays_per_scan=2000", "--set", "trainer.batch_size=512",
             "--set", "loss.hessian_samples=16"]
     assert map_tool.main(argv) == 0
     run = json.loads((out / "run.json").read_text())
-    assert run["scans"] == 3 and run["steps"] == 12
+    assert run["scans"] == 3 and run["steps"] == 3 * 4 + 3 and run["timing"]["final_s"] > 0
     maxima = run["scan_loss_max"]
     assert {"bce", "eikonal", "total", "grad_norm"} <= set(maxima)
     assert all(len(v) == 3 for v in maxima.values())
