@@ -18,6 +18,9 @@
       # chosen on 30 scans of the benchmark street (README): 1e-6 is neutral, 1e-4 over-smooths
       # thin parts (recall -4 %), 1e-5 is smoother than both baselines at equal F
       hessian_weight: 1.0e-5
+      # stencils may cross leaf faces, as in the paper: with the gradient bound (trainer) the
+      # cross-cell term measured better than the in-cell one (30 scans: C-L1 0.0362 vs 0.0366, smoother)
+      fd_within_cell: false
     trainer:
       steps_per_scan: 40
       batch_size: 2048

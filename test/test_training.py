@@ -204,6 +204,7 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     maxima = run["scan_loss_max"]
     assert {"bce", "eikonal", "total", "grad_norm"} <= set(maxima)
     assert all(len(v) == 3 for v in maxima.values())
+    assert {"bce", "grad_norm"} <= set(run["final_loss_max"])
     assert all(b > 0 for b in maxima["bce"]) and maxima["total"][0] >= maxima["bce"][0]
     assert len((out / "poses.txt").read_text().splitlines()) == 3 and (out / "mesh.ply").stat().st_size > 0
 

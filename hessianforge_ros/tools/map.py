@@ -2,8 +2,8 @@
 
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
 DIR/run.json (timings, peak memory, settings, and per scan the maximum of each loss term and of the
-gradient norm over its steps: a diverging run shows there). With ``--poses odometry`` the scans are posed by
-KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame (the first
+gradient norm over its steps, then the same over the final steps: a diverging run shows there). With
+``--poses odometry`` the scans are posed by KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame (the first
 scan's pose) is anchored to the ground truth interpolated at that pose's time, so mesh and poses land
 in the dataset's world frame (for evaluation).
 """
@@ -148,6 +148,7 @@ def main(argv=None) -> int:
         if n == 0:
             raise ValueError(f"{args.sequence}: no scans read")
         t3 = time.perf_counter()
+        mapper.trainer.stats.scan_max = {}  # from here: the final steps' maxima
         mapper.trainer.consolidate(args.final_steps, progress=lambda steps: tqdm(
             steps, desc="final steps", unit="step", disable=len(steps) == 0))
         timing["final_s"] = time.perf_counter() - t3
@@ -177,6 +178,7 @@ def main(argv=None) -> int:
         "octree_mb": mapper.trainer.field.octree.memory_bytes() / 2**20,
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
         "scan_loss_max": scan_max,
+        "final_loss_max": mapper.trainer.stats.scan_max,
         "settings": to_flat(cfg),
     }
     atomic.write_text(args.out / "run.json", json.dumps(run, indent=2) + "\n")
