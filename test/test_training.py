@@ -32,17 +32,22 @@ def dense_region(points, origins, radius=6.0):
     return points[d < radius]
 
 
-def test_zero_level_set_within_2cm_rms_of_the_true_surface():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+def map_trajectory(tr):
+    """Train on the six scans of TRAJECTORY (2 cm noise); returns the densely seen exact surface (M,3)."""
     rng = np.random.default_rng(0)
     exact_all = []
     for origin in TRAJECTORY:
         noisy, exact = scenes.scan(origin, noise=0.02, rng=rng, max_range=12.0)
         exact_all.append(exact)
         tr.train_scan(noisy, origin)
+    return dense_region(np.concatenate(exact_all)[::3], TRAJECTORY)
+
+
+def test_zero_level_set_within_2cm_rms_of_the_true_surface():
+    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+    exact = map_trajectory(tr)
     for _ in range(200):
         tr.step()
-    exact = dense_region(np.concatenate(exact_all)[::3], TRAJECTORY)
     rms = surface_error(tr, exact)
     print(f"surface RMS {rms * 100:.2f} cm over {len(exact)} points")
     assert rms < 0.02
@@ -234,17 +239,12 @@ def test_final_steps_fit_the_surface_better_than_as_many_constant_rate_steps():
     errors = {}
     for finish in ("steps", "final"):
         tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
-        rng = np.random.default_rng(0)
-        exact_all = []
-        for origin in TRAJECTORY:
-            noisy, exact = scenes.scan(origin, noise=0.02, rng=rng, max_range=12.0)
-            exact_all.append(exact)
-            tr.train_scan(noisy, origin)
+        exact = map_trajectory(tr)
         if finish == "final":
             tr.consolidate(200)
         else:
             for _ in range(200):
                 tr.step()
-        errors[finish] = surface_error(tr, dense_region(np.concatenate(exact_all)[::3], TRAJECTORY))
+        errors[finish] = surface_error(tr, exact)
     print({k: f"{v * 100:.2f} cm" for k, v in errors.items()})
     assert errors["final"] < errors["steps"]
