@@ -209,11 +209,14 @@ class Trainer:
         seen. These ``steps`` (default: trainer.final_steps) draw batches from the replay buffer
         alone and decay the learning rate by a cosine to ``final_lr_factor`` of its value, which
         averages that jitter out; the learning rate is restored afterwards, so mapping can go on.
-        ``progress``, if given, wraps the step range (e.g. tqdm). Returns the last step's losses.
+        ``progress``, if given, wraps the step range (e.g. tqdm). ``stats.scan_max`` then holds
+        the final steps' maxima, as it holds a scan's. Returns the last step's losses.
         """
         steps = self.cfg.trainer.final_steps if steps is None else steps
         lr0, end = self.cfg.trainer.learning_rate, self.cfg.trainer.final_lr_factor
         losses: dict[str, float] = {}
+        with self.lock:
+            self.stats.scan_max = {}
         try:
             for i in (progress or iter)(range(steps)):
                 cosine = 0.5 * (1.0 + math.cos(math.pi * i / max(1, steps - 1)))

@@ -2,10 +2,10 @@
 
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
 DIR/run.json (timings, peak memory, settings, and per scan the maximum of each loss term and of the
-gradient norm over its steps, then the same over the final steps: a diverging run shows there). With
-``--poses odometry`` the scans are posed by KISS-ICP as in the node; when the input also has ground-truth poses, the odometry frame (the first
-scan's pose) is anchored to the ground truth interpolated at that pose's time, so mesh and poses land
-in the dataset's world frame (for evaluation).
+gradient norm over its steps, then the same over the final steps: a diverging run shows there).
+With ``--poses odometry`` the scans are posed by KISS-ICP as in the node; when the input also has
+ground-truth poses, the odometry frame (the first scan's pose) is anchored to the ground truth
+interpolated at that pose's time, so mesh and poses land in the dataset's world frame (for evaluation).
 """
 from __future__ import annotations
 
@@ -147,11 +147,10 @@ def main(argv=None) -> int:
             n += 1
         if n == 0:
             raise ValueError(f"{args.sequence}: no scans read")
-        t3 = time.perf_counter()
-        mapper.trainer.stats.scan_max = {}  # from here: the final steps' maxima
+        t_final = time.perf_counter()
         mapper.trainer.consolidate(args.final_steps, progress=lambda steps: tqdm(
             steps, desc="final steps", unit="step", disable=len(steps) == 0))
-        timing["final_s"] = time.perf_counter() - t3
+        timing["final_s"] = time.perf_counter() - t_final
         t3 = time.perf_counter()
         mesh = mapper.full_mesh(refine=False)
         if args.poses == "odometry" and len(gt_track) == n:
