@@ -106,8 +106,9 @@ class TrainerConfig:
                                         "it the term's feedback through the decoder blew the field up", min=0.0)
     max_grad_norm: float = _f(10.0, "clip the gradient's total norm to this before each step (0: off); "
                                     "steady-state norms are 1-3, a Hessian-term blow-up reached 1e10", min=0.0)
-    final_steps: int = _f(0, "offline (map): optimiser steps over the whole replay buffer after the last "
-                             "scan, the learning rate decayed by a cosine (settles the field's step noise)", min=0)
+    final_steps: int = _f(0, "optimiser steps over the whole replay buffer after the last scan, the "
+                             "learning rate decayed by a cosine (settles the field's step noise): map runs "
+                             "them at the end, the node before its shutdown save", min=0)
     final_lr_factor: float = _f(0.05, "learning rate at the end of the final steps, as a fraction of "
                                       "learning_rate", min=0.0, max=1.0)
     device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])

@@ -39,8 +39,10 @@ failed + queued (+ the one being integrated). ``failed`` are odometry failures, 
 in the odometry range, and training failures.
 
 SIGINT / SIGTERM end the spin loop; the scans still queued are integrated, then (with
-``node.save_on_shutdown`` and something mapped) mesh.ply and poses.txt are written once and the
-process exits with status 0. A second signal aborts that final save. Exit status 1 means a runtime
+``node.save_on_shutdown`` and something mapped) ``trainer.final_steps`` steps over the whole map
+settle the field (progress logged every ``node.status_period``; default 0 steps), mesh.ply and
+poses.txt are written once and the process exits with status 0. A second signal cuts the final
+steps short (the save still happens); one during the save aborts it. Exit status 1 means a runtime
 failure (unreadable ``node.map_file``, the final save failed), 2 a bad setting or argument.
 """
 from __future__ import annotations
@@ -497,6 +499,38 @@ def _make_node_class():
             return self._answer(response, action)
 
         # ------------------------------------------------------------------ shutdown
+        def final_steps(self) -> None:
+            """``trainer.final_steps`` replay-only steps, learning rate decayed (Trainer.consolidate),
+            before the shutdown save. A signal (KeyboardInterrupt) or an error ends them early; the
+            field as it is then gets saved."""
+            steps = self.cfg.trainer.final_steps
+            if steps <= 0 or self.worker.trained == 0:
+                return
+            log, started = self.get_logger(), time.monotonic()
+            log.info(f"final steps: {steps} over the whole map before saving "
+                     "(a second signal skips the rest)")
+            done = 0
+
+            def logged(steps_range):
+                nonlocal done
+                last = started
+                for done in steps_range:
+                    if time.monotonic() - last >= self.cfg.node.status_period:
+                        last = time.monotonic()
+                        log.info(f"final steps: {done}/{steps}")
+                    yield done
+                done = steps
+
+            try:
+                losses = self.mapper.trainer.consolidate(progress=logged)
+                log.info(f"final steps: {steps} in {time.monotonic() - started:.1f} s, "
+                         f"loss {losses.get('total', float('nan')):.4f}")
+            except KeyboardInterrupt:
+                log.warning(f"final steps interrupted after {done}/{steps}: saving the field as it is")
+            except Exception as exc:
+                log.error(f"final steps failed after {done}/{steps} ({type(exc).__name__}: {exc}): "
+                          "saving the field as it is")
+
         def close(self) -> int:
             """Stop taking work, integrate what is queued, do the final save. Returns the exit
             status (0, or 1 when the final save failed)."""
@@ -514,6 +548,7 @@ def _make_node_class():
             if not self.mapped():
                 self.get_logger().info("nothing mapped: no files written")
                 return 0
+            self.final_steps()
             try:
                 self.save_mesh()
                 self.save_poses()

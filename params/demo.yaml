@@ -13,6 +13,9 @@
       steps_per_scan: 8
       batch_size: 2048
       torch_threads: 1
+      # on shutdown, before the save: these settings on the first 30 scans of the quality street,
+      # 400 steps: C-L1 0.0438 -> 0.0375 m, F 86.9 -> 88.8 %, about a minute on one core
+      final_steps: 400
     mesher:
       resolution: 0.1
       local_radius: 20.0

@@ -384,7 +384,8 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     mesh, trajectory, lidar = _street()
     scans = _scans(mesh, trajectory, lidar)
     out_dir = tmp_path / "out"
-    settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir)}
+    # more final steps than the test waits for: the second signal has to cut them short
+    settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 10**6}
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
         node = run.node
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -475,11 +476,20 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         answer = run.call(node.create_client(Trigger, "/mapper/save_map"))
         assert answer.success and (out_dir / "map.pt").is_file(), answer.message
 
-        # SIGINT: a clean exit that writes mesh.ply and poses.txt once more.
+        # SIGINT: the final steps start; a second SIGINT cuts them short, and the exit is still
+        # clean and writes mesh.ply and poses.txt once more.
         saved.unlink()
+        run.proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 60.0
+        while not re.search(r"final steps: \d+/1000000", run.text()):
+            assert run.proc.poll() is None, "mapper exited during the final steps:\n" + run.text()
+            assert time.monotonic() < deadline, "no final-step progress logged:\n" + run.text()
+            time.sleep(0.2)
         code = run.stop(signal.SIGINT)
         text = run.text()
         assert code == 0, text
+    assert "final steps: 1000000 over the whole map before saving" in text
+    assert re.search(r"final steps interrupted after \d+/1000000: saving the field as it is", text), text
     assert (out_dir / "mesh.ply").is_file() and (out_dir / "poses.txt").is_file(), text
     poses = np.loadtxt(out_dir / "poses.txt", ndmin=2)
     assert poses.shape == (SCANS, 12)
@@ -499,4 +509,5 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         assert len(paths[-1].poses) == SCANS
         assert run.stop(signal.SIGTERM) == 0, run.text()
     assert "continuing the map of" in run.text()
+    assert "final steps" not in run.text()  # nothing new was integrated: nothing to settle
     assert (tmp_path / "continued" / "mesh.ply").is_file()
