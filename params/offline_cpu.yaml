@@ -1,7 +1,8 @@
 # Offline mapping on a CPU (`map`, `make bench-quality`): the demo's narrower MLPs, every ray of a
 # scan sampled for training (coverage: the mesher keeps only leaves that got samples), more free-space
 # samples, more optimiser steps per scan than a live node can afford, final steps over the whole map
-# once the scans are in, and a Hessian weight tuned on the street (README, quality figures).
+# once the scans are in, a mesh grid of half the leaf size, and a Hessian weight tuned on the street
+# (README, quality figures).
 /**:
   ros__parameters:
     decoder:
@@ -30,4 +31,7 @@
       # 400 final steps on 30 scans: C-L1 -6 %, flat ground 20 % smoother; 1000 for the 100-scan street
       final_steps: 1000
     mesher:
-      resolution: 0.1
+      # half the leaf edge: a grid cell is meshed only when its 8 corners lie in allocated, sampled
+      # leaves, so at 0.1 m every cell straddling a leaf face at the map's border is lost (30 scans,
+      # same field: 0.05 m gave recall 90.4 vs 84.9 %, C-L1 0.0296 vs 0.0336)
+      resolution: 0.05
