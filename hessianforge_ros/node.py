@@ -514,12 +514,12 @@ def _make_node_class():
             def logged(steps_range):
                 nonlocal done
                 last = started
-                for done in steps_range:
+                for i in steps_range:
                     if time.monotonic() - last >= self.cfg.node.status_period:
                         last = time.monotonic()
                         log.info(f"final steps: {done}/{steps}")
-                    yield done
-                done = steps
+                    yield i
+                    done = i + 1  # consolidate has taken step i when it asks for the next
 
             try:
                 losses = self.mapper.trainer.consolidate(progress=logged)
