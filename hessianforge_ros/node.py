@@ -509,14 +509,14 @@ def _make_node_class():
             log, started = self.get_logger(), time.monotonic()
             log.info(f"final steps: {steps} over the whole map before saving "
                      "(a second signal skips the rest)")
+            progress = Throttle(self.cfg.node.status_period)
+            progress.admit("final steps")  # the line above is the first of the period
             done = 0
 
             def logged(steps_range):
                 nonlocal done
-                last = started
                 for i in steps_range:
-                    if time.monotonic() - last >= self.cfg.node.status_period:
-                        last = time.monotonic()
+                    if progress.admit("final steps")[0]:
                         log.info(f"final steps: {done}/{steps}")
                     yield i
                     done = i + 1  # consolidate has taken step i when it asks for the next
