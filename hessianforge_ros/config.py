@@ -63,6 +63,12 @@ class SamplingConfig:
                               min_exclusive=True)
     truncation: float = _f(0.5, "signed-distance labels are clipped to +-truncation (m)", min=0.0,
                            min_exclusive=True)
+    labels: str = _f("ray", "ray: projective distance to the hit along the ray; plane: distance "
+                     "to the hit's tangent plane (projective times |cos incidence|, normals by PCA "
+                     "of the scan's nearest neighbours)", choices=["ray", "plane"])
+    normal_neighbors: int = _f(32, "neighbours per PCA normal (labels: plane)", min=3, max=256)
+    min_incidence_cos: float = _f(0.05, "smallest |cos incidence| applied to a label (labels: plane)",
+                                  min=0.0, max=1.0, min_exclusive=True)
     min_range: float = _f(1.5, "hits closer than this are ignored (m)", min=0.0)
     max_range: float = _f(60.0, "hits farther than this are ignored (m)", min=0.0, min_exclusive=True)
 

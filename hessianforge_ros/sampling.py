@@ -1,8 +1,9 @@
 """Training samples and their signed-distance labels from one posed scan.
 
 For a ray from the sensor origin o to a hit p at range r (unit direction d), a sample at distance t
-along the ray, o + t*d, gets the projective signed distance label r - t (metres), clipped to
-+-truncation: positive between sensor and surface, negative behind it (see ``field``).
+along the ray, o + t*d, gets the projective signed distance label r - t (metres), or with ``labels: plane`` the distance to
+the hit's tangent plane (r - t) * |cos a| (a: the ray's incidence angle, see ``normals``), clipped
+to +-truncation: positive between sensor and surface, negative behind it (see ``field``).
 
 * surface samples: t = r + sigma*eps, eps ~ N(0, 1) clipped to +-3, i.e. a band around the hit;
 * free-space samples: t ~ U(0, r - 3*sigma), between the sensor and the surface band.
@@ -66,17 +67,22 @@ def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig
 
 
 def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
-                generator: torch.Generator | None = None) -> Samples:
+                generator: torch.Generator | None = None,
+                incidence: torch.Tensor | None = None) -> Samples:
     """Draw surface and free-space samples along up to ``cfg.rays_per_scan`` rays of a scan.
 
-    Args: points (N,3) world-frame hits (m); origin (3,) sensor position in the world (m).
+    Args: points (N,3) world-frame hits (m); origin (3,) sensor position in the world (m);
+    incidence (N,) |cos| of each ray's incidence angle, which scales its labels (None: 1, the
+    projective label).
     """
     dev = points.device
     keep = valid_rays(points, origin, cfg)
     hits = points[keep]
+    scale = None if incidence is None else incidence.to(dev)[keep]
     if hits.shape[0] > cfg.rays_per_scan:
         pick = torch.randperm(hits.shape[0], generator=generator, device="cpu")[: cfg.rays_per_scan]
         hits = hits[pick.to(dev)]
+        scale = None if scale is None else scale[pick.to(dev)]
     ray = hits - origin
     r = torch.linalg.norm(ray, dim=-1, keepdim=True)  # (R,1)
     d = ray / r
@@ -93,5 +99,6 @@ def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
     t = torch.cat([t_surf, t_free], dim=1)  # (R,S)
     kind = torch.cat([torch.full_like(t_surf, SURFACE), torch.full_like(t_free, FREE)], dim=1)
     pts = origin + d[:, None, :] * t[..., None]
-    labels = (r - t).clamp(-cfg.truncation, cfg.truncation)
+    labels = r - t if scale is None else (r - t) * scale[:, None]
+    labels = labels.clamp(-cfg.truncation, cfg.truncation)
     return Samples(pts.reshape(-1, 3), labels.reshape(-1), kind.reshape(-1).to(torch.uint8))

@@ -23,6 +23,7 @@ from .device import pick_device
 from .field import NeuralSDF
 from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_in_one_cell,
                      stencil_inside)
+from .normals import incidence_cosines
 from .replay import ReplayBuffer
 from .sampling import SURFACE, Samples, sample_scan, surface_band
 
@@ -79,7 +80,13 @@ class Trainer:
         """
         pts = as_tensor(points_world, self.device)
         org = as_tensor(origin, self.device).reshape(3)
-        samples = sample_scan(pts, org, self.cfg.sampling, self.generator)
+        sc = self.cfg.sampling
+        incidence = None
+        if sc.labels == "plane":
+            cpu = pts.cpu().numpy()
+            incidence = as_tensor(incidence_cosines(cpu, org.cpu().numpy(), sc.normal_neighbors,
+                                                    sc.min_incidence_cos), self.device)
+        samples = sample_scan(pts, org, sc, self.generator, incidence)
         band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
         surface = samples.points[samples.kind == SURFACE]
         with self.lock:

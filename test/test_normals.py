@@ -1,0 +1,49 @@
+"""Scan normals, incidence cosines, and the tangent-plane labels built from them."""
+import numpy as np
+import torch
+
+import scenes
+from hessianforge_ros.config import SamplingConfig
+from hessianforge_ros.normals import incidence_cosines, pca_normals
+from hessianforge_ros.sampling import sample_scan
+
+
+def test_pca_normals_of_a_noisy_plane_and_no_normal_on_a_line():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-2.0, 2.0, (2000, 2))
+    tilt = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    plane = np.c_[xy, -(tilt[0] * xy[:, 0] + tilt[1] * xy[:, 1]) / tilt[2]]
+    plane += rng.normal(0.0, 0.005, plane.shape)
+    normals, valid = pca_normals(plane, 16)
+    assert valid.mean() > 0.95
+    assert np.median(np.abs(normals[valid] @ tilt)) > 0.99
+    line = np.c_[np.linspace(0.0, 5.0, 500), np.zeros(500), np.zeros(500)] + rng.normal(0, 1e-4, (500, 3))
+    assert not pca_normals(line, 16)[1].any()
+
+
+def test_incidence_cosine_on_the_ground_is_height_over_range():
+    origin = np.array([0.0, 0.0, 1.7])
+    _, hits = scenes.scan(origin, max_range=12.0)
+    ground = hits[np.abs(hits[:, 2]) < 1e-6]
+    cos = incidence_cosines(ground, origin, 32, floor=0.01)
+    expected = origin[2] / np.linalg.norm(ground - origin, axis=1)
+    resolved = cos < 1.0  # rays whose neighbourhood gave a normal
+    assert resolved.mean() > 0.8
+    np.testing.assert_allclose(cos[resolved], expected[resolved], atol=0.02)
+
+
+def test_plane_labels_are_the_distance_to_the_ground_and_ray_labels_overstate_it():
+    origin = np.array([0.0, 0.0, 1.7])
+    _, hits = scenes.scan(origin, max_range=12.0)
+    ground = hits[np.abs(hits[:, 2]) < 1e-6]
+    pts, org = torch.tensor(ground, dtype=torch.float32), torch.tensor(origin, dtype=torch.float32)
+    cfg = SamplingConfig(rays_per_scan=len(ground), free_samples=8, truncation=10.0)
+    cos = torch.tensor(incidence_cosines(ground, origin, 32, floor=0.01), dtype=torch.float32)
+    resolved = (cos < 1.0).repeat_interleave(cfg.surface_samples + cfg.free_samples)
+    plane = sample_scan(pts, org, cfg, torch.Generator().manual_seed(0), cos)
+    ray = sample_scan(pts, org, cfg, torch.Generator().manual_seed(0))
+    height = plane.points[:, 2]  # the exact signed distance to the ground plane z = 0
+    err_plane = (plane.labels - height)[resolved].abs()
+    err_ray = (ray.labels - height)[resolved].abs()
+    assert float(err_plane.max()) < 0.02
+    assert float(err_ray.median()) > 10 * float(err_plane.median())
