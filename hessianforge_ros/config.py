@@ -69,6 +69,9 @@ class SamplingConfig:
     normal_neighbors: int = _f(32, "neighbours per PCA normal (labels: plane)", min=3, max=256)
     min_incidence_cos: float = _f(0.05, "smallest |cos incidence| applied to a label (labels: plane)",
                                   min=0.0, max=1.0, min_exclusive=True)
+    max_band_stretch: float = _f(3.0, "labels: plane: surface samples spread sigma/|cos| along the "
+                                 "ray, so they reach sigma off the surface, at most this many sigma",
+                                 min=1.0)
     min_range: float = _f(1.5, "hits closer than this are ignored (m)", min=0.0)
     max_range: float = _f(60.0, "hits farther than this are ignored (m)", min=0.0, min_exclusive=True)
 

@@ -5,8 +5,9 @@ along the ray, o + t*d, gets the projective signed distance label r - t (metres)
 the hit's tangent plane (r - t) * |cos a| (a: the ray's incidence angle, see ``normals``), clipped
 to +-truncation: positive between sensor and surface, negative behind it (see ``field``).
 
-* surface samples: t = r + sigma*eps, eps ~ N(0, 1) clipped to +-3, i.e. a band around the hit;
-* free-space samples: t ~ U(0, r - 3*sigma), between the sensor and the surface band.
+* surface samples: t = r + s*eps, eps ~ N(0, 1) clipped to +-3, i.e. a band around the hit, with
+  s = sigma, or for tangent-plane labels s = sigma / |cos a| (at most ``max_band_stretch`` sigma);
+* free-space samples: t ~ U(0, r - 3*s), between the sensor and the surface band.
 """
 from __future__ import annotations
 
@@ -92,9 +93,13 @@ def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
         fn = torch.randn if normal else torch.rand
         return fn(*shape, generator=generator, device="cpu").to(dev)
 
+    # with tangent-plane labels, a sample sigma along a grazing ray is only sigma*|cos| off the
+    # surface: stretch the band so the samples behind the hit still pin the field's inside
+    # (measured: without, a second zero crossing formed 5-20 cm under the road)
+    spread = sigma if scale is None else sigma * (1.0 / scale).clamp(max=cfg.max_band_stretch)[:, None]
     eps = rand(hits.shape[0], cfg.surface_samples, normal=True).clamp_(-3.0, 3.0)
-    t_surf = r + sigma * eps
-    free_end = (r - 3.0 * sigma).clamp(min=0.0)
+    t_surf = r + spread * eps
+    free_end = (r - 3.0 * spread).clamp(min=0.0)
     t_free = rand(hits.shape[0], cfg.free_samples) * free_end
     t = torch.cat([t_surf, t_free], dim=1)  # (R,S)
     kind = torch.cat([torch.full_like(t_surf, SURFACE), torch.full_like(t_free, FREE)], dim=1)

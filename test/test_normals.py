@@ -47,3 +47,19 @@ def test_plane_labels_are_the_distance_to_the_ground_and_ray_labels_overstate_it
     err_ray = (ray.labels - height)[resolved].abs()
     assert float(err_plane.max()) < 0.02
     assert float(err_ray.median()) > 10 * float(err_plane.median())
+
+
+def test_plane_label_band_reaches_sigma_off_the_surface_at_grazing_incidence():
+    origin = np.array([0.0, 0.0, 1.7])
+    _, hits = scenes.scan(origin, max_range=12.0)
+    ground = hits[np.abs(hits[:, 2]) < 1e-6]
+    pts, org = torch.tensor(ground, dtype=torch.float32), torch.tensor(origin, dtype=torch.float32)
+    cfg = SamplingConfig(rays_per_scan=len(ground), free_samples=0, truncation=10.0)
+    cos = torch.tensor(incidence_cosines(ground, origin, 32, floor=0.01), dtype=torch.float32)
+    s = sample_scan(pts, org, cfg, torch.Generator().manual_seed(0), cos)
+    ray_cos = cos.repeat_interleave(cfg.surface_samples)
+    steep = (ray_cos < 1.0) & (ray_cos >= 1.0 / cfg.max_band_stretch)
+    grazing = (ray_cos < 0.5 / cfg.max_band_stretch)
+    # perpendicular spread sigma where the stretch is not capped, sigma*cos*stretch beyond
+    assert abs(float(s.labels[steep].std()) - cfg.surface_sigma) < 0.1 * cfg.surface_sigma
+    assert float(s.labels[grazing].std()) < 0.6 * cfg.surface_sigma
