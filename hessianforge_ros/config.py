@@ -63,7 +63,7 @@ class SamplingConfig:
                               min_exclusive=True)
     truncation: float = _f(0.5, "signed-distance labels are clipped to +-truncation (m)", min=0.0,
                            min_exclusive=True)
-    labels: str = _f("ray", "ray: projective distance to the hit along the ray; plane: distance "
+    labels: str = _f("plane", "ray: projective distance to the hit along the ray; plane: distance "
                      "to the hit's tangent plane (projective times |cos incidence|, normals by PCA "
                      "of the scan's nearest neighbours)", choices=["ray", "plane"])
     normal_neighbors: int = _f(32, "neighbours per PCA normal (labels: plane)", min=3, max=256)

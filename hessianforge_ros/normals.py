@@ -23,13 +23,15 @@ RESOLVED_RATIO = 9.0  # middle / smallest eigenvalue below this: the normal is n
 PLANE_RATIO = 0.05  # smallest / sum of eigenvalues above this: the neighbourhood is not a plane
 
 
-def pca_normals(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (N,3) and a validity mask (N,) bool of a cloud (N,3) m, from k neighbours."""
+def pca_normals(points: np.ndarray, k: int, query: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (M,3) and a validity mask (M,) bool at query points (M,3) m (None: the cloud
+    itself), from the k nearest neighbours in a cloud points (N,3) m."""
+    query = points if query is None else query
     n = points.shape[0]
     if n < 3:
-        return np.zeros((n, 3)), np.zeros(n, dtype=bool)
+        return np.zeros((query.shape[0], 3)), np.zeros(query.shape[0], dtype=bool)
     k = min(k, n)
-    _, idx = cKDTree(points).query(points, k=k, workers=-1)
+    _, idx = cKDTree(points).query(query, k=k, workers=-1)
     nb = points[idx]  # (N,k,3)
     nb = nb - nb.mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb) / k
@@ -41,19 +43,24 @@ def pca_normals(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     return eigvec[:, :, 0], valid
 
 
-def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: float) -> np.ndarray:
-    """|cos| of the angle between each hit's ray and its surface normal (N,), in [floor, 1].
+def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: float,
+                      index: np.ndarray | None = None) -> np.ndarray:
+    """|cos| of the angle between each hit's ray and its surface normal, in [floor, 1].
 
     Args: points (N,3) hits (m) and origin (3,) sensor position (m), in one frame; k neighbours per
-    normal; floor: the smallest cosine returned (a ray exactly along the surface gives no label).
-    Rays without a valid normal get 1 (the projective label).
+    normal; floor: the smallest cosine returned (a ray exactly along the surface gives no label);
+    index (M,) the hits to return cosines for (None: all), their neighbours taken from all points.
+    Returns (M,) cosines; rays without a valid normal get 1 (the projective label).
     """
     points = np.asarray(points, dtype=np.float64)
-    cos = np.ones(points.shape[0])
-    finite = np.isfinite(points).all(axis=1)
-    pts = points[finite]
-    normals, valid = pca_normals(pts, k)
-    ray = pts - np.asarray(origin, dtype=np.float64).reshape(1, 3)
+    query = points if index is None else points[np.asarray(index)]
+    cos = np.ones(query.shape[0])
+    cloud = points[np.isfinite(points).all(axis=1)]
+    finite = np.isfinite(query).all(axis=1)
+    if cloud.shape[0] < 3 or not finite.any():
+        return cos
+    normals, valid = pca_normals(cloud, k, query[finite])
+    ray = query[finite] - np.asarray(origin, dtype=np.float64).reshape(1, 3)
     ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
     c = np.abs(np.einsum("ni,ni->n", ray, normals))
     cos[np.flatnonzero(finite)] = np.where(valid, np.clip(c, floor, 1.0), 1.0)

@@ -67,6 +67,17 @@ def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig
     return (hits[:, None, :] + d[:, None, :] * t[None, :, None]).reshape(-1, 3)
 
 
+def pick_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
+              generator: torch.Generator | None = None) -> torch.Tensor:
+    """Indices (R,) into points (N,3) of the rays drawn for training: every valid ray, or a random
+    ``cfg.rays_per_scan`` of them (a scan of at most that many is kept whole and in order)."""
+    keep = torch.nonzero(valid_rays(points, origin, cfg)).squeeze(1)
+    if keep.numel() > cfg.rays_per_scan:
+        pick = torch.randperm(keep.numel(), generator=generator, device="cpu")[: cfg.rays_per_scan]
+        keep = keep[pick.to(points.device)]
+    return keep
+
+
 def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
                 generator: torch.Generator | None = None,
                 incidence: torch.Tensor | None = None) -> Samples:
@@ -77,13 +88,9 @@ def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
     projective label).
     """
     dev = points.device
-    keep = valid_rays(points, origin, cfg)
-    hits = points[keep]
-    scale = None if incidence is None else incidence.to(dev)[keep]
-    if hits.shape[0] > cfg.rays_per_scan:
-        pick = torch.randperm(hits.shape[0], generator=generator, device="cpu")[: cfg.rays_per_scan]
-        hits = hits[pick.to(dev)]
-        scale = None if scale is None else scale[pick.to(dev)]
+    rays = pick_rays(points, origin, cfg, generator)
+    hits = points[rays]
+    scale = None if incidence is None else incidence.to(dev)[rays]
     ray = hits - origin
     r = torch.linalg.norm(ray, dim=-1, keepdim=True)  # (R,1)
     d = ray / r

@@ -25,7 +25,7 @@ from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_i
                      stencil_inside)
 from .normals import incidence_cosines
 from .replay import ReplayBuffer
-from .sampling import SURFACE, Samples, sample_scan, surface_band
+from .sampling import SURFACE, Samples, pick_rays, sample_scan, surface_band
 
 
 @dataclass
@@ -81,12 +81,13 @@ class Trainer:
         pts = as_tensor(points_world, self.device)
         org = as_tensor(origin, self.device).reshape(3)
         sc = self.cfg.sampling
+        rays = pick_rays(pts, org, sc, self.generator)
         incidence = None
-        if sc.labels == "plane":
-            cpu = pts.cpu().numpy()
-            incidence = as_tensor(incidence_cosines(cpu, org.cpu().numpy(), sc.normal_neighbors,
-                                                    sc.min_incidence_cos), self.device)
-        samples = sample_scan(pts, org, sc, self.generator, incidence)
+        if sc.labels == "plane":  # normals from the whole scan, for the drawn rays only
+            incidence = as_tensor(incidence_cosines(
+                pts.cpu().numpy(), org.cpu().numpy(), sc.normal_neighbors, sc.min_incidence_cos,
+                rays.cpu().numpy()), self.device)
+        samples = sample_scan(pts[rays], org, sc, self.generator, incidence)
         band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
         surface = samples.points[samples.kind == SURFACE]
         with self.lock:

@@ -13,11 +13,6 @@
       # ~5 % of free samples land in the octree (the rest are dropped): 32 per ray carve the free
       # side of edges that surface samples behind nearby hits inflate (30 scans: C-L1 -3 %)
       free_samples: 32
-      # labels as distances to each hit's tangent plane, the surface band stretched by 1/|cos| (at
-      # most 3x): projective labels overstate the distance by 1/|cos incidence| (3-7x on the
-      # ground), which lifted the road 1.6 cm and sank sparsely hit sidewalk (30 scans: C-L1
-      # 0.0385 -> 0.0324, F 89.1 -> 91.3, flat ground 1.41 -> 0.89; |grad u| 1.0 at the ground)
-      labels: plane
       max_range: 40.0
     loss:
       hessian_samples: 64

@@ -63,3 +63,13 @@ def test_plane_label_band_reaches_sigma_off_the_surface_at_grazing_incidence():
     # perpendicular spread sigma where the stretch is not capped, sigma*cos*stretch beyond
     assert abs(float(s.labels[steep].std()) - cfg.surface_sigma) < 0.1 * cfg.surface_sigma
     assert float(s.labels[grazing].std()) < 0.6 * cfg.surface_sigma
+
+
+def test_cosines_of_chosen_rays_use_the_whole_scan_as_neighbours():
+    origin = np.array([0.0, 0.0, 1.7])
+    _, hits = scenes.scan(origin, max_range=12.0)
+    hits[::97] = np.nan  # dropouts must not break the neighbour search
+    index = np.random.default_rng(1).choice(len(hits), 500, replace=False)
+    full = incidence_cosines(hits, origin, 32, floor=0.01)
+    np.testing.assert_allclose(incidence_cosines(hits, origin, 32, floor=0.01, index=index), full[index])
+    assert np.all(full[::97] == 1.0)
