@@ -1,9 +1,10 @@
 """Training samples and their signed-distance labels from one posed scan.
 
 For a ray from the sensor origin o to a hit p at range r (unit direction d), a sample at distance t
-along the ray, o + t*d, gets the projective signed distance label r - t (metres), or with ``labels: plane`` the distance to
-the hit's tangent plane (r - t) * |cos a| (a: the ray's incidence angle, see ``normals``), clipped
-to +-truncation: positive between sensor and surface, negative behind it (see ``field``).
+along the ray, o + t*d, gets the projective signed distance label r - t (metres), or with
+``labels: plane`` the distance to the hit's tangent plane (r - t) * |cos a| (a: the ray's incidence
+angle, see ``normals``), clipped to +-truncation: positive between sensor and surface, negative
+behind it (see ``field``).
 
 * surface samples: t = r + s*eps, eps ~ N(0, 1) clipped to +-3, i.e. a band around the hit, with
   s = sigma, or for tangent-plane labels s = sigma / |cos a| (at most ``max_band_stretch`` sigma);
