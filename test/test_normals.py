@@ -21,27 +21,37 @@ def test_pca_normals_of_a_noisy_plane_and_no_normal_on_a_line():
     assert not pca_normals(line, 16)[1].any()
 
 
+ORIGIN = np.array([0.0, 0.0, 1.7])  # sensor height over the analytic scene's ground z = 0
+
+
+def ground_hits() -> np.ndarray:
+    """Exact hits (N,3) on the ground of one scan from ORIGIN."""
+    _, hits = scenes.scan(ORIGIN, max_range=12.0)
+    return hits[np.abs(hits[:, 2]) < 1e-6]
+
+
+def sample_ground(cfg: SamplingConfig, plane: bool = True):
+    """Samples of the ground scan (tangent-plane labels, or projective ones) and each ray's cosine (N,)."""
+    ground = ground_hits()
+    cos = torch.tensor(incidence_cosines(ground, ORIGIN, 32, floor=0.01), dtype=torch.float32)
+    pts, org = torch.tensor(ground, dtype=torch.float32), torch.tensor(ORIGIN, dtype=torch.float32)
+    return sample_scan(pts, org, cfg, torch.Generator().manual_seed(0), cos if plane else None), cos
+
+
 def test_incidence_cosine_on_the_ground_is_height_over_range():
-    origin = np.array([0.0, 0.0, 1.7])
-    _, hits = scenes.scan(origin, max_range=12.0)
-    ground = hits[np.abs(hits[:, 2]) < 1e-6]
-    cos = incidence_cosines(ground, origin, 32, floor=0.01)
-    expected = origin[2] / np.linalg.norm(ground - origin, axis=1)
+    ground = ground_hits()
+    cos = incidence_cosines(ground, ORIGIN, 32, floor=0.01)
+    expected = ORIGIN[2] / np.linalg.norm(ground - ORIGIN, axis=1)
     resolved = cos < 1.0  # rays whose neighbourhood gave a normal
     assert resolved.mean() > 0.8
     np.testing.assert_allclose(cos[resolved], expected[resolved], atol=0.02)
 
 
 def test_plane_labels_are_the_distance_to_the_ground_and_ray_labels_overstate_it():
-    origin = np.array([0.0, 0.0, 1.7])
-    _, hits = scenes.scan(origin, max_range=12.0)
-    ground = hits[np.abs(hits[:, 2]) < 1e-6]
-    pts, org = torch.tensor(ground, dtype=torch.float32), torch.tensor(origin, dtype=torch.float32)
-    cfg = SamplingConfig(rays_per_scan=len(ground), free_samples=8, truncation=10.0)
-    cos = torch.tensor(incidence_cosines(ground, origin, 32, floor=0.01), dtype=torch.float32)
+    cfg = SamplingConfig(rays_per_scan=10**6, free_samples=8, truncation=10.0)
+    plane, cos = sample_ground(cfg)
+    ray, _ = sample_ground(cfg, plane=False)
     resolved = (cos < 1.0).repeat_interleave(cfg.surface_samples + cfg.free_samples)
-    plane = sample_scan(pts, org, cfg, torch.Generator().manual_seed(0), cos)
-    ray = sample_scan(pts, org, cfg, torch.Generator().manual_seed(0))
     height = plane.points[:, 2]  # the exact signed distance to the ground plane z = 0
     err_plane = (plane.labels - height)[resolved].abs()
     err_ray = (ray.labels - height)[resolved].abs()
@@ -50,26 +60,20 @@ def test_plane_labels_are_the_distance_to_the_ground_and_ray_labels_overstate_it
 
 
 def test_plane_label_band_reaches_sigma_off_the_surface_at_grazing_incidence():
-    origin = np.array([0.0, 0.0, 1.7])
-    _, hits = scenes.scan(origin, max_range=12.0)
-    ground = hits[np.abs(hits[:, 2]) < 1e-6]
-    pts, org = torch.tensor(ground, dtype=torch.float32), torch.tensor(origin, dtype=torch.float32)
-    cfg = SamplingConfig(rays_per_scan=len(ground), free_samples=0, truncation=10.0)
-    cos = torch.tensor(incidence_cosines(ground, origin, 32, floor=0.01), dtype=torch.float32)
-    s = sample_scan(pts, org, cfg, torch.Generator().manual_seed(0), cos)
+    cfg = SamplingConfig(rays_per_scan=10**6, free_samples=0, truncation=10.0)
+    s, cos = sample_ground(cfg)
     ray_cos = cos.repeat_interleave(cfg.surface_samples)
     steep = (ray_cos < 1.0) & (ray_cos >= 1.0 / cfg.max_band_stretch)
-    grazing = (ray_cos < 0.5 / cfg.max_band_stretch)
+    grazing = ray_cos < 0.5 / cfg.max_band_stretch
     # perpendicular spread sigma where the stretch is not capped, sigma*cos*stretch beyond
     assert abs(float(s.labels[steep].std()) - cfg.surface_sigma) < 0.1 * cfg.surface_sigma
     assert float(s.labels[grazing].std()) < 0.6 * cfg.surface_sigma
 
 
 def test_cosines_of_chosen_rays_use_the_whole_scan_as_neighbours():
-    origin = np.array([0.0, 0.0, 1.7])
-    _, hits = scenes.scan(origin, max_range=12.0)
+    _, hits = scenes.scan(ORIGIN, max_range=12.0)
     hits[::97] = np.nan  # dropouts must not break the neighbour search
     index = np.random.default_rng(1).choice(len(hits), 500, replace=False)
-    full = incidence_cosines(hits, origin, 32, floor=0.01)
-    np.testing.assert_allclose(incidence_cosines(hits, origin, 32, floor=0.01, index=index), full[index])
+    full = incidence_cosines(hits, ORIGIN, 32, floor=0.01)
+    np.testing.assert_allclose(incidence_cosines(hits, ORIGIN, 32, floor=0.01, index=index), full[index])
     assert np.all(full[::97] == 1.0)
