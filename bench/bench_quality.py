@@ -30,6 +30,7 @@ OUT/quality.png (meshes side by side, coloured by their distance to the ground t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import math
@@ -516,8 +517,8 @@ def _previous_rows(out: Path, names: list[str], simulated: bool, settings: dict)
         old = {r["name"]: r for r in previous["rows"]}
     except (OSError, ValueError, KeyError) as exc:
         raise SystemExit(f"--reuse: cannot read the previous rows from {path}: {exc}")
-    differ = {k: (previous["settings"].get(k), v) for k, v in settings.items()
-              if previous["settings"].get(k) != v}
+    before, now = _dotted(previous["settings"]), _dotted(settings)
+    differ = {k: (before.get(k), v) for k, v in now.items() if before.get(k) != v}
     if differ:
         raise SystemExit("--reuse: the previous run used other settings (previous, now): "
                          + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in differ.items()))
@@ -528,10 +529,24 @@ def _previous_rows(out: Path, names: list[str], simulated: bool, settings: dict)
     return {n: old[n] for n in names}
 
 
+def _dotted(settings: dict, prefix: str = "") -> dict:
+    """Nested settings flattened to dotted keys ({"config": {"loss": {"x": 1}}} -> {"config.loss.x": 1})."""
+    flat = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            flat.update(_dotted(value, f"{prefix}{key}."))
+        else:
+            flat[prefix + key] = value
+    return flat
+
+
 def _run_settings(args, cfg) -> dict:
-    """What a learned or baseline row depends on besides the simulation (quality.json keys)."""
+    """What a learned or baseline row depends on besides the simulation (quality.json keys),
+    including every resolved setting, so that an edited params file or a changed default in the
+    code refuses ``--reuse`` (as JSON values, which is how the previous run's are read back)."""
     return {"steps_per_scan": args.steps, "params": str(args.params), "cpu_small": args.cpu_small,
-            "mesher_resolution_m": cfg.mesher.resolution}
+            "mesher_resolution_m": cfg.mesher.resolution,
+            "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
 
 
 def main(argv=None) -> int:
