@@ -32,7 +32,7 @@ def pca_normals(points: np.ndarray, k: int, query: np.ndarray | None = None) -> 
         return np.zeros((query.shape[0], 3)), np.zeros(query.shape[0], dtype=bool)
     k = min(k, n)
     _, idx = cKDTree(points).query(query, k=k, workers=-1)
-    nb = points[idx]  # (N,k,3)
+    nb = points[idx]  # (M,k,3)
     nb = nb - nb.mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb) / k
     eigval, eigvec = np.linalg.eigh(cov)  # ascending
@@ -57,7 +57,7 @@ def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: flo
     cos = np.ones(query.shape[0])
     cloud = points[np.isfinite(points).all(axis=1)]
     finite = np.isfinite(query).all(axis=1)
-    if cloud.shape[0] < 3 or not finite.any():
+    if not finite.any():
         return cos
     normals, valid = pca_normals(cloud, k, query[finite])
     ray = query[finite] - np.asarray(origin, dtype=np.float64).reshape(1, 3)
