@@ -23,9 +23,9 @@ from .device import pick_device
 from .field import NeuralSDF
 from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_in_one_cell,
                      stencil_inside)
-from .normals import incidence_cosines
+from .normals import HitMap, incidence_cosines
 from .replay import ReplayBuffer
-from .sampling import SURFACE, Samples, pick_rays, sample_scan, surface_band
+from .sampling import SURFACE, Samples, pick_rays, sample_scan, surface_band, valid_rays
 
 
 @dataclass
@@ -68,6 +68,9 @@ class Trainer:
             {"params": list(self.field.decoder.parameters()),
              "weight_decay": cfg.trainer.decoder_weight_decay},
         ], lr=cfg.trainer.learning_rate)
+        sc = cfg.sampling
+        self.hit_map = (HitMap(sc.normal_map_voxel, sc.max_range)
+                        if sc.labels == "plane" and sc.normal_map_voxel > 0 else None)
         self.current: Samples | None = None
         self.stats = TrainStats()
         self.lock = threading.RLock()
@@ -83,10 +86,14 @@ class Trainer:
         sc = self.cfg.sampling
         rays = pick_rays(pts, org, sc, self.generator)
         incidence = None
-        if sc.labels == "plane":  # normals from the whole scan, for the drawn rays only
+        if sc.labels == "plane":  # normals from the whole scan and the hit map, for the drawn rays only
+            pts_np, org_np = pts.cpu().numpy(), org.cpu().numpy()
+            support = None if self.hit_map is None else self.hit_map.points
             incidence = as_tensor(incidence_cosines(
-                pts.cpu().numpy(), org.cpu().numpy(), sc.normal_neighbors, sc.min_incidence_cos,
-                rays.cpu().numpy()), self.device)
+                pts_np, org_np, sc.normal_neighbors, sc.min_incidence_cos, rays.cpu().numpy(),
+                support), self.device)
+            if self.hit_map is not None:  # in-range hits only (not the vehicle's own returns)
+                self.hit_map.add(pts_np[valid_rays(pts, org, sc).cpu().numpy()], org_np)
         samples = sample_scan(pts[rays], org, sc, self.generator, incidence)
         band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
         surface = samples.points[samples.kind == SURFACE]

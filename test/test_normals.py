@@ -4,7 +4,7 @@ import torch
 
 import scenes
 from hessianforge_ros.config import SamplingConfig
-from hessianforge_ros.normals import incidence_cosines, pca_normals
+from hessianforge_ros.normals import HitMap, incidence_cosines, pca_normals
 from hessianforge_ros.sampling import sample_scan
 
 
@@ -77,3 +77,31 @@ def test_cosines_of_chosen_rays_use_the_whole_scan_as_neighbours():
     full = incidence_cosines(hits, ORIGIN, 32, floor=0.01)
     np.testing.assert_allclose(incidence_cosines(hits, ORIGIN, 32, floor=0.01, index=index), full[index])
     assert np.all(full[::97] == 1.0)
+
+
+def test_hit_map_keeps_the_first_point_per_voxel_within_the_radius():
+    m = HitMap(voxel=0.5, radius=10.0)
+    m.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.1, 0.0, 0.0], [np.nan, 0.0, 0.0]]), np.zeros(3))
+    m.add(np.array([[0.3, 0.3, 0.3], [9.0, 0.0, 0.0]]), np.zeros(3))  # first voxel taken: skipped
+    np.testing.assert_allclose(m.points, [[0.1, 0.1, 0.1], [1.1, 0.0, 0.0], [9.0, 0.0, 0.0]])
+    m.add(np.zeros((0, 3)), np.array([15.0, 0.0, 0.0]))  # the sensor moved: only x = 9 is near
+    np.testing.assert_allclose(m.points, [[9.0, 0.0, 0.0]])
+
+
+def test_hit_map_resolves_far_ground_that_one_scan_sees_as_rings():
+    lidar = dict(noise=0.02, max_range=30.0, beams=16, columns=2048)  # rings metres apart out there
+    hits, _ = scenes.scan(ORIGIN, **lidar)
+    r = np.linalg.norm(hits - ORIGIN, axis=1)
+    far = np.flatnonzero((np.abs(hits[:, 2]) < 0.1) & (r > 15.0) & (r < 25.0))
+    expected = ORIGIN[2] / r[far]
+    alone = incidence_cosines(hits, ORIGIN, 32, 0.01, index=far)
+    assert (alone < 1.0).mean() < 0.05
+    m = HitMap(voxel=0.1, radius=40.0)
+    for x in (-16.0, -8.0, 8.0, 16.0):
+        for y in (-8.0, 8.0):
+            origin = ORIGIN + [x, y, 0.0]
+            m.add(scenes.scan(origin, rng=np.random.default_rng(int(100 + x + 2 * y)), **lidar)[0], origin)
+    cos = incidence_cosines(hits, ORIGIN, 32, 0.01, index=far, support=m.points)
+    resolved = cos < 1.0
+    assert resolved.mean() > 0.5
+    assert np.median(np.abs(cos - expected)[resolved]) < 0.01
