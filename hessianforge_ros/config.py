@@ -68,8 +68,8 @@ class SamplingConfig:
                      "of the scan's nearest neighbours)", choices=["ray", "plane"])
     normal_neighbors: int = _f(32, "neighbours per PCA normal (labels: plane)", min=3, max=256)
     normal_map_voxel: float = _f(0.1, "labels: plane: voxel (m) of the map of earlier scans' hits "
-                                 "that joins each scan's normal neighbourhoods (far ground, seen "
-                                 "as sparse rings); 0: the scan alone", min=0.0)
+                                 "that joins the neighbour search where the scan gives no normal "
+                                 "(far ground, seen as sparse rings); 0: the scan alone", min=0.0)
     min_incidence_cos: float = _f(0.05, "smallest |cos incidence| applied to a label (labels: plane)",
                                   min=0.0, max=1.0, min_exclusive=True)
     max_band_stretch: float = _f(3.0, "labels: plane: surface samples spread sigma/|cos| along the "

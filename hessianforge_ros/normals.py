@@ -105,12 +105,13 @@ def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: flo
     finite = np.isfinite(query).all(axis=1)
     if not finite.any():
         return cos
-    normals, valid = pca_normals(cloud, k, query[finite])
+    query = query[finite]
+    normals, valid = pca_normals(cloud, k, query)
     if support is not None and len(support) and not valid.all():
         redo = np.flatnonzero(~valid)
         normals[redo], valid[redo] = pca_normals(
-            np.concatenate([cloud, np.asarray(support, dtype=np.float64)]), k, query[finite][redo])
-    ray = query[finite] - np.asarray(origin, dtype=np.float64).reshape(1, 3)
+            np.concatenate([cloud, np.asarray(support, dtype=np.float64)]), k, query[redo])
+    ray = query - np.asarray(origin, dtype=np.float64).reshape(1, 3)
     ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
     c = np.abs(np.einsum("ni,ni->n", ray, normals))
     cos[np.flatnonzero(finite)] = np.where(valid, np.clip(c, floor, 1.0), 1.0)
