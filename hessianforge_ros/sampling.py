@@ -88,10 +88,17 @@ def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
     incidence (N,) |cos| of each ray's incidence angle, which scales its labels (None: 1, the
     projective label).
     """
-    dev = points.device
     rays = pick_rays(points, origin, cfg, generator)
-    hits = points[rays]
-    scale = None if incidence is None else incidence.to(dev)[rays]
+    return sample_rays(points[rays], origin, cfg, generator,
+                       None if incidence is None else incidence.to(points.device)[rays])
+
+
+def sample_rays(hits: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
+                generator: torch.Generator | None = None,
+                incidence: torch.Tensor | None = None) -> Samples:
+    """Surface and free-space samples along the rays to hits (R,3) (m, world frame, drawn by
+    ``pick_rays``); incidence (R,) |cos| per ray, or None (projective labels)."""
+    dev = hits.device
     ray = hits - origin
     r = torch.linalg.norm(ray, dim=-1, keepdim=True)  # (R,1)
     d = ray / r
@@ -104,7 +111,8 @@ def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
     # with tangent-plane labels, a sample sigma along a grazing ray is only sigma*|cos| off the
     # surface: stretch the band so the samples behind the hit still pin the field's inside
     # (measured: without, a second zero crossing formed 5-20 cm under the road)
-    spread = sigma if scale is None else sigma * (1.0 / scale).clamp(max=cfg.max_band_stretch)[:, None]
+    spread = (sigma if incidence is None
+              else sigma * (1.0 / incidence).clamp(max=cfg.max_band_stretch)[:, None])
     eps = rand(hits.shape[0], cfg.surface_samples, normal=True).clamp_(-3.0, 3.0)
     t_surf = r + spread * eps
     free_end = (r - 3.0 * spread).clamp(min=0.0)
@@ -112,6 +120,6 @@ def sample_scan(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
     t = torch.cat([t_surf, t_free], dim=1)  # (R,S)
     kind = torch.cat([torch.full_like(t_surf, SURFACE), torch.full_like(t_free, FREE)], dim=1)
     pts = origin + d[:, None, :] * t[..., None]
-    labels = r - t if scale is None else (r - t) * scale[:, None]
+    labels = r - t if incidence is None else (r - t) * incidence[:, None]
     labels = labels.clamp(-cfg.truncation, cfg.truncation)
     return Samples(pts.reshape(-1, 3), labels.reshape(-1), kind.reshape(-1).to(torch.uint8))

@@ -25,7 +25,7 @@ from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_i
                      stencil_inside)
 from .normals import HitMap, incidence_cosines
 from .replay import ReplayBuffer
-from .sampling import SURFACE, Samples, pick_rays, sample_scan, surface_band, valid_rays
+from .sampling import SURFACE, Samples, pick_rays, sample_rays, surface_band, valid_rays
 
 
 @dataclass
@@ -94,7 +94,7 @@ class Trainer:
                 support), self.device)
             if self.hit_map is not None:  # in-range hits only (not the vehicle's own returns)
                 self.hit_map.add(pts_np[valid_rays(pts, org, sc).cpu().numpy()], org_np)
-        samples = sample_scan(pts[rays], org, sc, self.generator, incidence)
+        samples = sample_rays(pts[rays], org, sc, self.generator, incidence)
         band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
         surface = samples.points[samples.kind == SURFACE]
         with self.lock:
