@@ -48,24 +48,33 @@ def valid_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig) 
 
 
 def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
-                 spacing: float) -> torch.Tensor:
-    """Points along every valid ray within +-2 sigma of its hit: where the scan puts surface.
+                 spacing: float, margin: float = 0.0) -> torch.Tensor:
+    """Points along every valid ray within +-2 sigma of its hit, and each hit moved +-margin along
+    each axis: where the scan puts surface.
 
     The octree is allocated over these, not only over the training samples, so that every
     measured hit (not just the ``rays_per_scan`` drawn for training) gets feature nodes on both
-    sides of the surface and the mesher finds the whole observed surface.
+    sides of the surface and the mesher finds the whole observed surface. Along a grazing ray the
+    band hardly leaves the surface (+-2 cm vertically for a 0.2 m band at 5 degrees), so a
+    surface lying just under a leaf face would have no leaf beyond it, and the marching-cubes cells
+    across that face (one grid step, ``margin``, from the surface) could not be meshed: on the
+    street's 15 cm high sidewalks, 5 cm under the faces at z = 0.2 m, that left rows of holes.
 
     Args: points (N,3) world hits (m); origin (3,) sensor position (m); spacing (m): the largest
     gap between band points along a ray (a quarter leaf: a ray then misses only leaves it clips
-    at a corner, under 0.5 % of the band).
-    Returns: (N' * S, 3) world points (m), N' the valid hits, S >= 5 points per ray.
+    at a corner, under 0.5 % of the band); margin (m): 0 for the ray band alone.
+    Returns: (N' * S, 3) world points (m), N' the valid hits, S >= 5 points per ray (+6 with a margin).
     """
     hits = points[valid_rays(points, origin, cfg)]
     ray = hits - origin
     d = ray / torch.linalg.norm(ray, dim=-1, keepdim=True)
     steps = max(5, math.ceil(4.0 * cfg.surface_sigma / spacing) + 1)
     t = torch.linspace(-2.0, 2.0, steps, device=points.device) * cfg.surface_sigma  # (S,)
-    return (hits[:, None, :] + d[:, None, :] * t[None, :, None]).reshape(-1, 3)
+    band = hits[:, None, :] + d[:, None, :] * t[None, :, None]  # (N',S,3)
+    if margin > 0.0:
+        axes = torch.eye(3, dtype=hits.dtype, device=hits.device) * margin
+        band = torch.cat([band, hits[:, None, :] + torch.cat([axes, -axes])[None]], dim=1)
+    return band.reshape(-1, 3)
 
 
 def pick_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,

@@ -95,7 +95,8 @@ class Trainer:
             if self.hit_map is not None:  # in-range hits only (not the vehicle's own returns)
                 self.hit_map.add(pts_np[valid_rays(pts, org, sc).cpu().numpy()], org_np)
         samples = sample_rays(pts[rays], org, sc, self.generator, incidence)
-        band = surface_band(pts, org, self.cfg.sampling, 0.25 * self.field.octree.leaf_size)
+        # the mesher's cells reach one grid step from the surface: their leaves must exist
+        band = surface_band(pts, org, sc, 0.25 * self.field.octree.leaf_size, self.cfg.mesher.resolution)
         surface = samples.points[samples.kind == SURFACE]
         with self.lock:
             replaced = self.field.octree.allocate(torch.cat([band, surface]))
