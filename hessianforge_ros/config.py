@@ -130,7 +130,9 @@ class TrainerConfig:
 
 @dataclass
 class MesherConfig:
-    resolution: float = _f(0.1, "marching-cubes grid step (m)", min=0.0, min_exclusive=True)
+    resolution: float = _f(0.1, "marching-cubes grid step (m); the trainer also allocates the leaves "
+                           "this far from each hit (the cells across a leaf face need the leaf beyond)",
+                           min=0.0, min_exclusive=True)
     block_cells: int = _f(32, "cells per edge of a meshing block", min=2, max=512)
     chunk_points: int = _f(262144, "SDF points per query chunk (bounds memory)", min=1)
     min_component_faces: int = _f(50, "connected components with fewer faces are dropped", min=0)
