@@ -202,27 +202,26 @@ def test_allocated_leaves_without_training_samples_are_not_meshed():
     assert everything.vertices[:, 0].max() > 2.5
 
 
-
-@pytest.mark.parametrize("margin, covered", [(0.0, False), (RES, True)])
-def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_margin(margin, covered):
+def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_margin():
     """Ground 3.5 cm under the leaf face z = 0.2 m, seen 12-20 m out from 1.7 m up: the ray band
     rises under 3 cm, so the leaves above come only from the hits moved one grid step, and without
     them no marching-cubes cell across the face (top corners at z = 0.2) can be meshed."""
     z0 = 0.165
     cfg = mesher_config()
-    field = ExactField(cfg, fn=lambda p: p[:, 2] - z0)
     r, a = np.meshgrid(np.arange(12.0, 20.0, 0.1), np.deg2rad(np.arange(-20.0, 20.0, 0.25)), indexing="ij")
     hits = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3)
     origin = torch.tensor([0.0, 0.0, z0 + 1.7])
-    band = surface_band(torch.tensor(hits, dtype=torch.float32), origin, cfg.sampling,
-                        0.25 * field.octree.leaf_size, margin)
-    fill(field, band)
-    mesh = Mesher(cfg.mesher).full_mesh(field)
-    inner = hits[(r.ravel() > 13.0) & (r.ravel() < 19.0) & (np.abs(a.ravel()) < np.deg2rad(18.0))]
-    if not covered:
-        assert len(mesh.faces) == 0 or np.all(np.abs(mesh.vertices[:, 2] - z0) > 0.05)
-        return
+
+    def mesh_with(margin):
+        field = ExactField(cfg, fn=lambda p: p[:, 2] - z0)
+        fill(field, surface_band(torch.tensor(hits, dtype=torch.float32), origin, cfg.sampling,
+                                 0.25 * field.octree.leaf_size, margin))
+        return Mesher(cfg.mesher).full_mesh(field)
+
+    assert len(mesh_with(0.0).faces) == 0
+    mesh = mesh_with(RES)
     assert np.abs(mesh.vertices[:, 2] - z0).max() < 1e-3
+    inner = hits[(r.ravel() > 13.0) & (r.ravel() < 19.0) & (np.abs(a.ravel()) < np.deg2rad(18.0))]
     d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
     assert np.mean(d < 0.1) > 0.99
 
