@@ -41,7 +41,7 @@ from hessianforge_ros.config import config_from_flat  # noqa: E402
 from hessianforge_ros.device import pick_device  # noqa: E402
 from hessianforge_ros.field import NeuralSDF  # noqa: E402
 from hessianforge_ros.mesher import Mesher  # noqa: E402
-from hessianforge_ros.sampling import SURFACE, sample_scan  # noqa: E402
+from hessianforge_ros.sampling import SURFACE, approach, sample_scan  # noqa: E402
 from hessianforge_ros.trainer import Trainer  # noqa: E402
 
 
@@ -98,12 +98,14 @@ def build_fields(kinds, n_scans, max_range, train_steps, device) -> dict:
         field = AnalyticSDF(cfg.octree, cfg.decoder, device)
         gen = torch.Generator().manual_seed(0)
         for origin, _, exact in scans:
-            samples = sample_scan(torch.from_numpy(exact).to(device),
-                                  torch.tensor(origin, dtype=torch.float32, device=device),
-                                  cfg.sampling, gen)
+            hits = torch.from_numpy(exact).to(device)
+            sensor = torch.tensor(origin, dtype=torch.float32, device=device)
+            samples = sample_scan(hits, sensor, cfg.sampling, gen)
             surface = samples.points[samples.kind == SURFACE]
             field.octree.allocate(surface)
             field.octree.add_support(surface)  # as the trainer counts its samples
+            field.octree.add_seen(approach(hits, sensor, cfg.sampling, cfg.mesher.free_side_depth,
+                                           0.25 * field.octree.leaf_size))
         fields["analytic"] = field
     return fields, info
 

@@ -138,6 +138,11 @@ class MesherConfig:
     min_component_faces: int = _f(50, "connected components with fewer faces are dropped", min=0)
     min_leaf_samples: int = _f(1, "a cell is meshed only when its 8 corners lie in leaves with at "
                                   "least this many training samples (0: any allocated leaf)", min=0)
+    free_side_depth: float = _f(1.0, "a cell's triangles are kept only when one of its corners on the free "
+                                "side (u > 0) lies in a leaf that the last this-many metres of some ray "
+                                "crossed before its hit; deep behind surfaces, where only behind-surface "
+                                "samples reach, the field turns positive again (a ghost layer 30 cm under "
+                                "the street's sidewalks). 0: off", min=0.0)
     local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
                              min_exclusive=True)
 

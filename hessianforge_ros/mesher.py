@@ -5,7 +5,10 @@ global grid anchored at the origin, so neighbouring blocks share their boundary 
 blocks overlapping allocated leaf nodes are meshed, and inside a block only *observed* cells keep their
 triangles: all 8 corners in allocated leaves that training samples fell in (``min_leaf_samples``;
 leaves exist wherever a scan measured surface, but the field is only fitted where samples were
-drawn). No surface is invented in unknown or unfitted space.
+drawn). No surface is invented in unknown or unfitted space, nor behind observed surfaces: a cell
+also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``free_side_depth``
+metres of some ray crossed before its hit (deep behind a surface, where only behind-surface samples
+reach, the field may turn positive again and would give a second, inverted surface).
 
 ``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the timer's
 cheap path), ``full_mesh`` re-meshes everything (the save service).
@@ -75,22 +78,32 @@ class Mesher:
             sdf, inside = field.query(grid, chunk=self.cfg.chunk_points)
             fitted = field.octree.support(grid) >= self.cfg.min_leaf_samples
             shape = (len(group), n, n, n)
+            if self.cfg.free_side_depth > 0:
+                seen = field.octree.seen_free(grid).cpu().numpy().reshape(shape)
+            else:
+                seen = np.ones(shape, dtype=bool)
             sdf = sdf.cpu().numpy().reshape(shape)
             inside = inside.cpu().numpy().reshape(shape)
             fitted = (fitted.cpu().numpy() & inside.reshape(-1)).reshape(shape)
-            for b, values, ins, fit in zip(group, sdf, inside, fitted):
-                mesh = self._mesh_block(b, values, ins, fit)
+            for b, values, ins, fit, free in zip(group, sdf, inside, fitted, seen & (sdf > 0)):
+                mesh = self._mesh_block(b, values, ins, fit, free)
                 if mesh is not None:
                     out[tuple(int(v) for v in b)] = mesh
         return out
 
-    def _mesh_block(self, block, values: np.ndarray, inside: np.ndarray, fitted: np.ndarray):
+    def _mesh_block(self, block, values: np.ndarray, inside: np.ndarray, fitted: np.ndarray,
+                    free: np.ndarray):
+        """Mesh one block from its (n,n,n) grid arrays: SDF values, inside the map, in fitted
+        leaves, and free-side samples (u > 0) in leaves seen free; None when nothing is kept."""
         c = self.cells
         observed = np.ones((c, c, c), dtype=bool)
+        any_free = np.zeros((c, c, c), dtype=bool)
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
                     observed &= fitted[dx:dx + c, dy:dy + c, dz:dz + c]
+                    any_free |= free[dx:dx + c, dy:dy + c, dz:dz + c]
+        observed &= any_free
         if not observed.any():
             return None
         seen = values[inside]

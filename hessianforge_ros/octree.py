@@ -11,7 +11,9 @@ sorted codes of its allocated nodes: a query point is *inside* the map when its 
 (then its enclosing coarser nodes are too, and all their corners exist). Each leaf also counts the
 training samples that fell in it (its *support*): leaves are allocated wherever a scan measured
 surface, but the field is only fitted where samples were drawn, and the mesher uses the count to
-keep surface where there was data.
+keep surface where there was data. A second set of leaf codes, not tied to allocation, holds every
+leaf that the last stretch of some ray crossed before its hit (*seen free*): the mesher keeps a zero
+crossing only where its free side was seen.
 """
 from __future__ import annotations
 
@@ -86,6 +88,7 @@ class FeatureOctree(nn.Module):
         self.dim = int(cfg.feature_dim)
         self.corners = [SortedKeys(self.device_) for _ in range(self.levels)]
         self.leaves = SortedKeys(self.device_)
+        self.seen = SortedKeys(self.device_)  # leaves seen free, allocated or not (values unused)
         self.counts = [0] * self.levels
         # Feature rows grow by doubling; rows at and beyond counts[n] are unused and never get gradients.
         self.features = nn.ParameterList(
@@ -148,7 +151,17 @@ class FeatureOctree(nn.Module):
         """Count each of ``points`` (N,3) in the support of its leaf (points outside are ignored)."""
         self.leaves.add(self._leaf_codes(points))
 
+    def add_seen(self, points: torch.Tensor) -> None:
+        """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free."""
+        new = self.seen.missing(self._leaf_codes(points))
+        if new.numel():
+            self.seen.insert(new, torch.zeros_like(new))
+
     # ------------------------------------------------------------------ queries
+    def seen_free(self, points: torch.Tensor) -> torch.Tensor:
+        """(N,3) -> (N,) bool: the point's leaf was seen free (see ``add_seen``)."""
+        return self.seen.find(self._leaf_codes(points))[1]
+
     def support(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) int64: training samples counted in the point's leaf (0 outside the map)."""
         return self.leaves.find(self._leaf_codes(points))[0]
@@ -198,7 +211,7 @@ class FeatureOctree(nn.Module):
 
     def memory_bytes(self) -> int:
         """Bytes held: feature matrices (with their spare capacity) and all hash tables."""
-        total = self.leaves.nbytes() + sum(t.nbytes() for t in self.corners)
+        total = self.leaves.nbytes() + self.seen.nbytes() + sum(t.nbytes() for t in self.corners)
         return total + sum(p.numel() * p.element_size() for p in self.features)
 
     def state(self) -> dict:
@@ -207,6 +220,7 @@ class FeatureOctree(nn.Module):
             "cfg": self.cfg.__dict__.copy(),
             "leaves": self.leaves.keys.clone(),
             "leaf_support": self.leaves.values.clone(),
+            "seen_leaves": self.seen.keys.clone(),
             "corner_keys": [t.keys.clone() for t in self.corners],
             "corner_rows": [t.values.clone() for t in self.corners],
             "features": [p.detach()[: n].clone() for p, n in zip(self.features, self.counts)],
@@ -220,6 +234,11 @@ class FeatureOctree(nn.Module):
         support = state.get("leaf_support")
         tree.leaves.values = (support.to(tree.device_) if support is not None
                               else torch.ones_like(tree.leaves.keys))
+        # in maps saved before leaves were marked seen free, every allocated leaf counts as seen:
+        # the mesher's free-side rule then keeps the surface it kept before
+        seen = state.get("seen_leaves", state["leaves"])
+        tree.seen.keys = seen.to(tree.device_)
+        tree.seen.values = torch.zeros_like(tree.seen.keys)
         for level in range(tree.levels):
             tree.corners[level].keys = state["corner_keys"][level].to(tree.device_)
             tree.corners[level].values = state["corner_rows"][level].to(tree.device_)

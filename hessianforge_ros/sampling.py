@@ -47,6 +47,13 @@ def valid_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig) 
     return torch.isfinite(r) & (r >= cfg.min_range) & (r <= cfg.max_range)
 
 
+def _valid_hits(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig):
+    """The valid hits (N',3), their unit ray directions (N',3) and ranges (N',) (m)."""
+    hits = points[valid_rays(points, origin, cfg)]
+    r = torch.linalg.norm(hits - origin, dim=-1, keepdim=True)
+    return hits, (hits - origin) / r, r[:, 0]
+
+
 def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,
                  spacing: float, margin: float = 0.0) -> torch.Tensor:
     """Points along every valid ray within +-2 sigma of its hit, and each hit moved +-margin along
@@ -65,9 +72,7 @@ def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig
     at a corner, under 0.5 % of the band); margin (m): 0 for the ray band alone.
     Returns: (N' * S, 3) world points (m), N' the valid hits, S >= 5 points per ray (+6 with a margin).
     """
-    hits = points[valid_rays(points, origin, cfg)]
-    ray = hits - origin
-    d = ray / torch.linalg.norm(ray, dim=-1, keepdim=True)
+    hits, d, _ = _valid_hits(points, origin, cfg)
     steps = max(5, math.ceil(4.0 * cfg.surface_sigma / spacing) + 1)
     t = torch.linspace(-2.0, 2.0, steps, device=points.device) * cfg.surface_sigma  # (S,)
     band = hits[:, None, :] + d[:, None, :] * t[None, :, None]  # (N',S,3)
@@ -75,6 +80,22 @@ def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig
         axes = torch.eye(3, dtype=hits.dtype, device=hits.device) * margin
         band = torch.cat([band, hits[:, None, :] + torch.cat([axes, -axes])[None]], dim=1)
     return band.reshape(-1, 3)
+
+
+def approach(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig, depth: float,
+             spacing: float) -> torch.Tensor:
+    """Points on the last ``depth`` metres of every valid ray before its hit, the hit included:
+    free space the scan saw just in front of the surface (the mesher's free-side rule, config
+    ``mesher.free_side_depth``).
+
+    Args: points (N,3) world hits (m); origin (3,) sensor position (m); depth (m); spacing (m): the
+    largest gap between points along a ray (a quarter leaf, as for ``surface_band``).
+    Returns: (N' * S, 3) world points (m), N' the valid hits, S = ceil(depth / spacing) + 1.
+    """
+    hits, d, r = _valid_hits(points, origin, cfg)
+    t = torch.linspace(0.0, depth, math.ceil(depth / spacing) + 1, device=points.device)  # (S,)
+    t = torch.minimum(t[None, :], r[:, None])  # (N',S): never behind the sensor
+    return (hits[:, None, :] - d[:, None, :] * t[..., None]).reshape(-1, 3)
 
 
 def pick_rays(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig,

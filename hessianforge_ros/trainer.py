@@ -25,7 +25,7 @@ from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_i
                      stencil_inside)
 from .normals import HitMap, incidence_cosines
 from .replay import ReplayBuffer
-from .sampling import SURFACE, Samples, pick_rays, sample_rays, surface_band, valid_rays
+from .sampling import SURFACE, Samples, approach, pick_rays, sample_rays, surface_band, valid_rays
 
 
 @dataclass
@@ -98,10 +98,14 @@ class Trainer:
         # the mesher's cells reach one grid step from the surface: their leaves must exist
         band = surface_band(pts, org, sc, 0.25 * self.field.octree.leaf_size, self.cfg.mesher.resolution)
         surface = samples.points[samples.kind == SURFACE]
+        depth = self.cfg.mesher.free_side_depth
+        seen = approach(pts, org, sc, depth, 0.25 * self.field.octree.leaf_size) if depth > 0 else None
         with self.lock:
             replaced = self.field.octree.allocate(torch.cat([band, surface]))
             self._carry_optimizer_state(replaced)
             self.field.octree.add_support(surface)
+            if seen is not None:
+                self.field.octree.add_seen(seen)
             samples = samples.select(self.field.octree.inside(samples.points))
             self.current = samples
             self.replay.add(samples)

@@ -17,7 +17,7 @@ import scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros.field import NeuralSDF
 from hessianforge_ros.mesher import Mesher
-from hessianforge_ros.sampling import SURFACE, sample_scan, surface_band
+from hessianforge_ros.sampling import SURFACE, approach, sample_scan, surface_band
 from hessianforge_ros.trainer import Trainer
 from test_training import TRAJECTORY, small_config
 
@@ -50,10 +50,12 @@ def mesher_config(**overrides):
     return config_from_flat(values)
 
 
-def fill(field, points):
-    """Allocate leaves over ``points`` and count them as training samples, as the trainer does."""
+def fill(field, points, seen=None):
+    """Allocate leaves over ``points`` and count them as training samples, as the trainer does, and
+    mark the leaves of ``seen`` (default: ``points``) seen free."""
     field.octree.allocate(points)
     field.octree.add_support(points)
+    field.octree.add_seen(points if seen is None else seen)
 
 
 def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0):
@@ -63,8 +65,10 @@ def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0
         _, exact = scenes.scan(origin - SHIFT, max_range=max_range, x_limit=x_limit,
                                beams=16, columns=180)
         hits = torch.from_numpy((exact + SHIFT).astype(np.float32))
-        samples = sample_scan(hits, torch.tensor(origin, dtype=torch.float32), cfg.sampling, gen)
-        fill(field, samples.points[samples.kind == SURFACE])
+        origin = torch.tensor(origin, dtype=torch.float32)
+        samples = sample_scan(hits, origin, cfg.sampling, gen)
+        fill(field, samples.points[samples.kind == SURFACE], approach(
+            hits, origin, cfg.sampling, cfg.mesher.free_side_depth, 0.25 * field.octree.leaf_size))
     return field
 
 
@@ -194,6 +198,7 @@ def test_allocated_leaves_without_training_samples_are_not_meshed():
         layer = torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32))
         field.octree.allocate(layer)  # the whole sheet
         field.octree.add_support(layer[torch.from_numpy(fitted)])  # samples only at x < 0
+        field.octree.add_seen(layer)
     mesh = Mesher(cfg.mesher).full_mesh(field)
     v = mesh.vertices
     assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
@@ -224,6 +229,34 @@ def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_m
     inner = hits[(r.ravel() > 13.0) & (r.ravel() < 19.0) & (np.abs(a.ravel()) < np.deg2rad(18.0))]
     d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
     assert np.mean(d < 0.1) > 0.99
+
+
+def test_a_field_turning_positive_again_behind_the_ground_is_not_meshed_there():
+    """Behind the ground, deeper than the surface samples' band, the field turns positive again (a
+    ghost layer 30 cm down, as the trained field does under the street's sidewalks): its cells
+    have their free side in leaves no ray crossed, and only the ground is meshed."""
+    z0 = 0.111
+    cfg = mesher_config()
+    r, a = np.meshgrid(np.arange(3.0, 10.0, 0.1), np.deg2rad(np.arange(-20.0, 20.0, 0.5)), indexing="ij")
+    hits = torch.tensor(np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3),
+                        dtype=torch.float32)
+    origin = torch.tensor([0.0, 0.0, z0 + 1.7])
+    behind = torch.cat([hits + torch.tensor([0.0, 0.0, dz]) for dz in np.arange(RES, -0.5, -0.05)])
+
+    def mesh_with(depth):
+        c = mesher_config(**{"mesher.free_side_depth": depth})
+        field = ExactField(c, fn=lambda p: np.abs(p[:, 2] - z0 + 0.15) - 0.15)  # zero at z0, z0 - 0.3
+        fill(field, behind, approach(hits, origin, c.sampling, 1.0, 0.25 * field.octree.leaf_size))
+        return Mesher(c.mesher).full_mesh(field)
+
+    ghost = mesh_with(0.0).vertices[:, 2]
+    assert (np.abs(ghost - z0) < 1e-3).sum() > 1000 and (np.abs(ghost - z0 + 0.3) < 1e-3).sum() > 1000
+    mesh = mesh_with(1.0)
+    assert np.abs(mesh.vertices[:, 2] - z0).max() < 1e-3  # the ghost layer is gone
+    inner = hits[(torch.from_numpy(r.ravel()) > 3.5) & (torch.from_numpy(r.ravel()) < 9.5)
+                 & (torch.from_numpy(np.abs(a.ravel())) < np.deg2rad(19.0))].numpy()
+    d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
+    assert np.mean(d < 0.1) > 0.99  # and the ground is whole
 
 
 # ---------------------------------------------------------------------------- (c) accuracy

@@ -124,3 +124,18 @@ def test_leaves_count_their_training_samples_and_keep_the_count_in_state():
     assert FeatureOctree.from_state(old_map).support(pts).tolist() == [1, 1, 1, 0]
     tree.allocate(torch.tensor([[-3.0, 0.0, 0.0]]))  # growth keeps the counts with their leaves
     assert tree.support(torch.cat([pts, torch.tensor([[-3.0, 0.0, 0.0]])])).tolist() == [3, 3, 1, 0, 0]
+
+
+def test_leaves_seen_free_are_kept_apart_from_allocation_and_in_state():
+    tree = FeatureOctree(OctreeConfig(leaf_size=0.5, levels=2, feature_dim=2))
+    pts = torch.tensor([[0.1, 0.1, 0.1], [1.2, 0.1, 0.1], [5.0, 5.0, 5.0], [-0.1, 0.1, 0.1]])
+    tree.allocate(pts[:2])
+    tree.add_seen(pts[1:3])  # seen free: allocated or not
+    tree.add_seen(pts[1:2])  # marking twice changes nothing
+    assert tree.seen_free(pts).tolist() == [False, True, True, False]
+    assert len(tree.seen) == 2
+    tree.allocate(pts[3:])  # growth leaves the marks alone
+    assert FeatureOctree.from_state(tree.state()).seen_free(pts).tolist() == [False, True, True, False]
+    old_map = tree.state()
+    del old_map["seen_leaves"]  # a map saved before leaves were marked: every allocated leaf is seen
+    assert FeatureOctree.from_state(old_map).seen_free(pts).tolist() == [True, True, False, True]

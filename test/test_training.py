@@ -140,6 +140,22 @@ def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays():
     assert covered > 0.995, covered
 
 
+def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free():
+    # the mesher keeps a zero crossing only where its free side lies in such leaves
+    tr = Trainer(small_config(**{"sampling.rays_per_scan": 200}))
+    origin = TRAJECTORY[2]
+    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
+    tr.add_scan(noisy, origin)
+    hits = torch.from_numpy(noisy.astype(np.float32))
+    ray = hits - torch.from_numpy(origin.astype(np.float32))
+    r = ray.norm(dim=1, keepdim=True)
+    valid = (r[:, 0] > tr.cfg.sampling.min_range) & (r[:, 0] > tr.cfg.mesher.free_side_depth)
+    t = torch.rand(int(valid.sum()), 1) * tr.cfg.mesher.free_side_depth
+    before = hits[valid] - t * ray[valid] / r[valid]
+    assert tr.field.octree.seen_free(before).float().mean() > 0.995  # corner clips, as for the band
+    assert not tr.field.octree.seen_free(hits[valid] + 2.0 * ray[valid] / r[valid]).all()
+
+
 def test_gradient_spikes_are_clipped_before_the_optimiser_step():
     # A blow-up of the Hessian term once produced a gradient norm of 1e10; Adam, being scale-free,
     # would have moved every weight by ~3 lr. The step must clip the total norm first.
