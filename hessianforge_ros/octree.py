@@ -152,8 +152,15 @@ class FeatureOctree(nn.Module):
         self.leaves.add(self._leaf_codes(points))
 
     def add_seen(self, points: torch.Tensor) -> None:
-        """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free."""
-        new = self.seen.missing(self._leaf_codes(points))
+        """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free.
+
+        Points in a row along a ray mostly share a leaf: a point in the same leaf as the one before
+        it is skipped before the Morton encoding (the marks are the same, the work a third).
+        """
+        ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
+        step = torch.ones(ijk.shape[0], dtype=torch.bool, device=ijk.device)
+        step[1:] = (ijk[1:] != ijk[:-1]).any(dim=1)
+        new = self.seen.missing(morton.encode(ijk[step]))
         if new.numel():
             self.seen.insert(new, torch.zeros_like(new))
 
