@@ -120,18 +120,26 @@ def test_snapshot_is_independent_of_further_training():
     assert not torch.allclose(tr.field.query(q)[0], before, equal_nan=True)
 
 
-def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays():
-    # 200 of ~10^4 rays are drawn for training; the octree must still cover every hit, with
-    # leaves on both sides of the surface along the ray, or the mesher leaves holes between the
-    # drawn rays.
+@pytest.fixture(scope="module")
+def one_scan():
+    """A trainer after one noiseless scan of which 200 rays were drawn: (trainer, hits (N,3),
+    rays from the sensor to them (N,3), their lengths (N,1))."""
     tr = Trainer(small_config(**{"sampling.rays_per_scan": 200}))
     origin = TRAJECTORY[2]
     noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
     tr.add_scan(noisy, origin)
     hits = torch.from_numpy(noisy.astype(np.float32))
     ray = hits - torch.from_numpy(origin.astype(np.float32))
-    valid = ray.norm(dim=1) > tr.cfg.sampling.min_range
-    d = ray / ray.norm(dim=1, keepdim=True)
+    return tr, hits, ray, ray.norm(dim=1, keepdim=True)
+
+
+def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays(one_scan):
+    # 200 of ~10^4 rays are drawn for training; the octree must still cover every hit, with
+    # leaves on both sides of the surface along the ray, or the mesher leaves holes between the
+    # drawn rays.
+    tr, hits, ray, r = one_scan
+    valid = r[:, 0] > tr.cfg.sampling.min_range
+    d = ray / r
     sigma = tr.cfg.sampling.surface_sigma
     offset = (torch.rand(int(valid.sum()), 1) * 4.0 - 2.0) * sigma  # anywhere in the +-2 sigma band
     covered = tr.field.octree.inside(hits[valid] + offset * d[valid]).float().mean()
@@ -140,15 +148,9 @@ def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays():
     assert covered > 0.995, covered
 
 
-def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free():
+def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free(one_scan):
     # the mesher keeps a zero crossing only where its free side lies in such leaves
-    tr = Trainer(small_config(**{"sampling.rays_per_scan": 200}))
-    origin = TRAJECTORY[2]
-    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
-    tr.add_scan(noisy, origin)
-    hits = torch.from_numpy(noisy.astype(np.float32))
-    ray = hits - torch.from_numpy(origin.astype(np.float32))
-    r = ray.norm(dim=1, keepdim=True)
+    tr, hits, ray, r = one_scan
     valid = (r[:, 0] > tr.cfg.sampling.min_range) & (r[:, 0] > tr.cfg.mesher.free_side_depth)
     t = torch.rand(int(valid.sum()), 1) * tr.cfg.mesher.free_side_depth
     before = hits[valid] - t * ray[valid] / r[valid]
