@@ -53,6 +53,17 @@ def as_tensor(a, device: torch.device) -> torch.Tensor:
     return t.to(device, torch.float32)
 
 
+def spread(n: int, k: int, device=None) -> torch.Tensor:
+    """Indices (min(n, k),) of k rows spread evenly over n, first and last included.
+
+    The Hessian term's points are taken this way from the batch's near-surface samples, which
+    are ordered [current scan | replay]: the first k would give the term only the newest scan
+    during online training, and the map it already holds would go unregularised."""
+    if n <= k:
+        return torch.arange(n, device=device)
+    return torch.linspace(0, n - 1, k, device=device).round().long()
+
+
 class Trainer:
     def __init__(self, cfg: MapperConfig, field_: NeuralSDF | None = None):
         self.cfg = cfg
@@ -154,7 +165,7 @@ class Trainer:
                 xs = xs[stencil_in_one_cell(xs, self.field.octree.leaf_size, lc.fd_step)]
             else:
                 xs = xs[stencil_inside(self.field.octree.inside, xs, lc.fd_step)]
-            xs = xs[: lc.hessian_samples]
+            xs = xs[spread(xs.shape[0], lc.hessian_samples, xs.device)]
             if xs.shape[0]:
                 terms["hessian"] = lc.hessian_weight * hessian_energy(
                     self.field.sdf, xs, lc.hessian_mode, lc.fd_step)

@@ -5,7 +5,8 @@ import torch
 
 import scenes
 from hessianforge_ros.config import config_from_flat
-from hessianforge_ros.trainer import Trainer
+from hessianforge_ros import trainer as trainer_module
+from hessianforge_ros.trainer import Trainer, spread
 
 TRAJECTORY = [np.array([x, -1.0, 1.5]) for x in np.linspace(-5.0, 6.0, 6)]
 
@@ -208,6 +209,32 @@ def test_hessian_gradient_is_bounded_by_a_fraction_of_the_data_gradient(weight, 
             want = (0 if gd is None else gd) + (0 if gh is None else scale * gh)
             torch.testing.assert_close(p.grad, torch.as_tensor(want).expand_as(p), rtol=1e-4, atol=1e-9)
 
+
+def test_hessian_samples_are_spread_over_the_current_scan_and_the_replayed_map(monkeypatch):
+    # The batch is [current scan | replay]; the term must regularise the whole map, not only the
+    # newest scan's samples (the first near-surface rows of the batch).
+    tr = Trainer(small_config(**{"loss.hessian_mode": "hybrid", "loss.hessian_weight": 1e-6,
+                                 "trainer.replay_fraction": 0.5}))
+    rng = np.random.default_rng(4)
+    for origin in (TRAJECTORY[0], TRAJECTORY[-1]):  # two scans 11 m apart
+        noisy, _ = scenes.scan(origin, noise=0.0, rng=rng, max_range=5.0)
+        tr.add_scan(noisy, origin)
+    seen = []
+    monkeypatch.setattr(trainer_module, "hessian_energy",
+                        lambda field, xs, mode, h: seen.append(xs) or xs.sum() * 0.0)
+    tr.losses(tr._batch())
+    (xs,) = seen
+    assert xs.shape[0] == tr.cfg.loss.hessian_samples
+    first, last = TRAJECTORY[0][0], TRAJECTORY[-1][0]
+    near_first = (xs[:, 0] - first).abs() < 5.5
+    near_last = (xs[:, 0] - last).abs() < 5.5
+    assert near_last.sum() > 10 and near_first.sum() > 10  # the current scan and the replayed one
+
+
+def test_spread_picks_evenly_including_both_ends():
+    assert spread(10, 4).tolist() == [0, 3, 6, 9]
+    assert spread(3, 8).tolist() == [0, 1, 2]
+    assert len(set(spread(1001, 64).tolist())) == 64
 
 def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     # run.json keeps, per scan, the largest value of each loss term over its steps: the record
