@@ -105,7 +105,7 @@ def build_fields(kinds, n_scans, max_range, train_steps, device) -> dict:
             field.octree.allocate(surface)
             field.octree.add_support(surface)  # as the trainer counts its samples
             field.octree.add_seen(approach(hits, sensor, cfg.sampling, cfg.mesher.free_side_depth,
-                                           0.25 * field.octree.leaf_size))
+                                           field.octree.ray_step))
         fields["analytic"] = field
     return fields, info
 

@@ -68,8 +68,9 @@ def surface_band(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig
     street's 15 cm high sidewalks, 5 cm under the faces at z = 0.2 m, that left rows of holes.
 
     Args: points (N,3) world hits (m); origin (3,) sensor position (m); spacing (m): the largest
-    gap between band points along a ray (a quarter leaf: a ray then misses only leaves it clips
-    at a corner, under 0.5 % of the band); margin (m): 0 for the ray band alone.
+    gap between band points along a ray (``FeatureOctree.ray_step``, a quarter leaf: a ray then
+    misses only leaves it clips at a corner, under 0.5 % of the band); margin (m): 0 for the ray
+    band alone.
     Returns: (N' * S, 3) world points (m), N' the valid hits, S >= 5 points per ray (+6 with a margin).
     """
     hits, d, _ = _valid_hits(points, origin, cfg)
@@ -89,7 +90,7 @@ def approach(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig, de
     ``mesher.free_side_depth``).
 
     Args: points (N,3) world hits (m); origin (3,) sensor position (m); depth (m); spacing (m): the
-    largest gap between points along a ray (a quarter leaf, as for ``surface_band``).
+    largest gap between points along a ray (``FeatureOctree.ray_step``, as for ``surface_band``).
     Returns: (N' * S, 3) world points (m), N' the valid hits, S = ceil(depth / spacing) + 1.
     """
     hits, d, r = _valid_hits(points, origin, cfg)

@@ -107,10 +107,10 @@ class Trainer:
                 self.hit_map.add(pts_np[valid_rays(pts, org, sc).cpu().numpy()], org_np)
         samples = sample_rays(pts[rays], org, sc, self.generator, incidence)
         # the mesher's cells reach one grid step from the surface: their leaves must exist
-        band = surface_band(pts, org, sc, 0.25 * self.field.octree.leaf_size, self.cfg.mesher.resolution)
+        band = surface_band(pts, org, sc, self.field.octree.ray_step, self.cfg.mesher.resolution)
         surface = samples.points[samples.kind == SURFACE]
         depth = self.cfg.mesher.free_side_depth
-        seen = approach(pts, org, sc, depth, 0.25 * self.field.octree.leaf_size) if depth > 0 else None
+        seen = approach(pts, org, sc, depth, self.field.octree.ray_step) if depth > 0 else None
         with self.lock:
             replaced = self.field.octree.allocate(torch.cat([band, surface]))
             self._carry_optimizer_state(replaced)

@@ -68,7 +68,7 @@ def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0
         origin = torch.tensor(origin, dtype=torch.float32)
         samples = sample_scan(hits, origin, cfg.sampling, gen)
         fill(field, samples.points[samples.kind == SURFACE], approach(
-            hits, origin, cfg.sampling, cfg.mesher.free_side_depth, 0.25 * field.octree.leaf_size))
+            hits, origin, cfg.sampling, cfg.mesher.free_side_depth, field.octree.ray_step))
     return field
 
 
@@ -220,7 +220,7 @@ def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_m
     def mesh_with(margin):
         field = ExactField(cfg, fn=lambda p: p[:, 2] - z0)
         fill(field, surface_band(torch.tensor(hits, dtype=torch.float32), origin, cfg.sampling,
-                                 0.25 * field.octree.leaf_size, margin))
+                                 field.octree.ray_step, margin))
         return Mesher(cfg.mesher).full_mesh(field)
 
     assert len(mesh_with(0.0).faces) == 0
@@ -246,7 +246,7 @@ def test_a_field_turning_positive_again_behind_the_ground_is_not_meshed_there():
     def mesh_with(depth):
         c = mesher_config(**{"mesher.free_side_depth": depth})
         field = ExactField(c, fn=lambda p: np.abs(p[:, 2] - z0 + 0.15) - 0.15)  # zero at z0, z0 - 0.3
-        fill(field, behind, approach(hits, origin, c.sampling, 1.0, 0.25 * field.octree.leaf_size))
+        fill(field, behind, approach(hits, origin, c.sampling, 1.0, field.octree.ray_step))
         return Mesher(c.mesher).full_mesh(field)
 
     ghost = mesh_with(0.0).vertices[:, 2]
