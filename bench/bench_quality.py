@@ -63,6 +63,13 @@ LEARNED = {
     "refine": (["decoder.kind=vcycle", "loss.hessian_mode=hybrid"], True),
 }
 ABLATION = ["plain", "vcycle", "hessian", "refine"]
+# The settings each baseline reads (run_tsdf, run_poisson); a learned row depends on all of them.
+# --reuse of a baseline compares only these, so a new engine setting does not re-make it.
+BASELINE_SETTINGS = {
+    "tsdf": ["mesher.resolution", "mesher.block_cells", "mesher.min_component_faces",
+             "sampling.min_range", "sampling.max_range"],
+    "poisson": ["mesher.resolution"],
+}
 # Narrow networks and small batches, for quick checks on a laptop-class CPU.
 CPU_SMALL = [
     "decoder.hidden_dim=32", "decoder.latent_dim=8", "octree.feature_dim=4",
@@ -505,7 +512,8 @@ def _select_rows(items) -> list[str]:
 
 def _previous_rows(out: Path, names: list[str], simulated: bool, settings: dict) -> dict[str, dict]:
     """The rows ``names`` of the previous run's quality.json in ``out`` (for ``--reuse``); refused
-    when that run used other ``settings`` (the keys of :func:`_run_settings`)."""
+    when that run used other ``settings`` (the keys of :func:`_run_settings`; for a baseline, those
+    of ``BASELINE_SETTINGS`` alone)."""
     if not names:
         return {}
     if simulated:
@@ -518,10 +526,12 @@ def _previous_rows(out: Path, names: list[str], simulated: bool, settings: dict)
     except (OSError, ValueError, KeyError) as exc:
         raise SystemExit(f"--reuse: cannot read the previous rows from {path}: {exc}")
     before, now = _dotted(previous["settings"]), _dotted(settings)
-    differ = {k: (before.get(k), v) for k, v in now.items() if before.get(k) != v}
-    if differ:
-        raise SystemExit("--reuse: the previous run used other settings (previous, now): "
-                         + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in differ.items()))
+    for name in names:
+        keys = now if name not in BASELINE_SETTINGS else [f"config.{k}" for k in BASELINE_SETTINGS[name]]
+        differ = {k: (before.get(k), now.get(k)) for k in keys if before.get(k) != now.get(k)}
+        if differ:
+            raise SystemExit(f"--reuse: row {name} of the previous run used other settings (previous, "
+                             "now): " + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in differ.items()))
     missing = [n for n in names if n not in old or old[n].get("skipped")
                or not (out / "rows" / n / "mesh.ply").exists()]
     if missing:
@@ -543,7 +553,8 @@ def _dotted(settings: dict, prefix: str = "") -> dict:
 def _run_settings(args, cfg) -> dict:
     """What a learned or baseline row depends on besides the simulation (quality.json keys),
     including every resolved setting, so that an edited params file or a changed default in the
-    code refuses ``--reuse`` (as JSON values, which is how the previous run's are read back)."""
+    code refuses ``--reuse`` of a learned row (as JSON values, which is how the previous run's are
+    read back)."""
     return {"steps_per_scan": args.steps, "params": str(args.params), "cpu_small": args.cpu_small,
             "mesher_resolution_m": cfg.mesher.resolution,
             "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
