@@ -111,6 +111,15 @@ class FeatureOctree(nn.Module):
         base = torch.floor(g)
         return base.to(torch.int64), g - base
 
+    def _distinct_leaves(self, points: torch.Tensor) -> torch.Tensor:
+        """(N,3) metres -> (M,3) int64 leaf coordinates of the points, a point in the same leaf as
+        the one before it skipped: points in a row along a ray mostly share a leaf, and the Morton
+        encoding that follows is the costly part."""
+        ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
+        step = torch.ones(ijk.shape[0], dtype=torch.bool, device=ijk.device)
+        step[1:] = (ijk[1:] != ijk[:-1]).any(dim=1)
+        return ijk[step]
+
     def _leaf_codes(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) metres -> (N,) Morton codes of the leaves holding them (float32, as allocated)."""
         leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
@@ -124,11 +133,12 @@ class FeatureOctree(nn.Module):
         replaced by a larger one, so an optimiser can carry its state over (see ``trainer``).
         """
         replaced = {}
-        leaf_codes = torch.unique(self._leaf_codes(points))  # 1-D unique: far cheaper than rows
-        new_leaves = self.leaves.missing(leaf_codes)
-        if new_leaves.numel():
-            self.leaves.insert(new_leaves, torch.zeros_like(new_leaves))
-        leaf_ijk = morton.decode(leaf_codes)
+        new_leaves = self.leaves.missing(morton.encode(self._distinct_leaves(points)))
+        if new_leaves.numel() == 0:
+            return replaced
+        self.leaves.insert(new_leaves, torch.zeros_like(new_leaves))
+        # an allocated leaf has its nodes and their corners at every level: only new leaves add any
+        leaf_ijk = morton.decode(new_leaves)
         for level in range(self.levels):
             ijk = leaf_ijk >> level  # floor division by 2**level, also for negative coordinates
             nodes = morton.decode(torch.unique(morton.encode(ijk)))
@@ -158,15 +168,8 @@ class FeatureOctree(nn.Module):
         self.leaves.add(self._leaf_codes(points))
 
     def add_seen(self, points: torch.Tensor) -> None:
-        """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free.
-
-        Points in a row along a ray mostly share a leaf: a point in the same leaf as the one before
-        it is skipped before the Morton encoding (the marks are the same, the work a third).
-        """
-        ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
-        step = torch.ones(ijk.shape[0], dtype=torch.bool, device=ijk.device)
-        step[1:] = (ijk[1:] != ijk[:-1]).any(dim=1)
-        new = self.seen.missing(morton.encode(ijk[step]))
+        """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free."""
+        new = self.seen.missing(morton.encode(self._distinct_leaves(points)))
         if new.numel():
             self.seen.insert(new, torch.zeros_like(new))
 
