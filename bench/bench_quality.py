@@ -3,10 +3,11 @@
     python bench/bench_quality.py --out out/bench [--frames 100] [--seed 0] [--noise 0.02]
                                   [--beams 64] [--columns 2048] [--steps N] [--params FILE]
                                   [--cpu-small] [--rows plain vcycle hessian refine tsdf poisson]
-                                  [--reuse ROW ...]
+                                  [--reuse ROW ...] [--jobs N]
 
 One seeded street is simulated into OUT/sim (kept when it exists with the same settings). Every
-learned row runs the offline mapper (``tools/map.py``) in this process with ground-truth poses:
+learned row runs the offline mapper (``tools/map.py``) with ground-truth poses, each row in a process
+of its own (``--jobs`` of them at once):
 
 1. ``plain``   one plain MLP decoder, no Hessian loss, no refinement
 2. ``vcycle``  multi-scale V-cycle decoder, no Hessian loss, no refinement
@@ -30,10 +31,12 @@ OUT/quality.png (meshes side by side, coloured by their distance to the ground t
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import contextlib
 import dataclasses
-import gc
 import json
 import math
+import multiprocessing
 import os
 import sys
 import threading
@@ -335,6 +338,14 @@ def run_poisson(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dic
 # Learned rows
 
 
+def _load_row_mesh(row_dir: Path) -> trimesh.Trimesh:
+    """A row's mesh.ply; an empty mesh (no surface found) is reported as a row, not an error."""
+    try:
+        return metrics.load_mesh(row_dir / "mesh.ply")
+    except metrics.EvalInputError:
+        return trimesh.Trimesh()
+
+
 def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.Trimesh, dict]:
     from hessianforge_ros.tools import map as map_tool
     sets, refine = LEARNED[name]
@@ -350,7 +361,7 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.
     if rc != 0:
         raise RuntimeError(f"map exited with code {rc}")
     run = json.loads((row_dir / "run.json").read_text())
-    mesh = metrics.load_mesh(row_dir / "mesh.ply")
+    mesh = _load_row_mesh(row_dir)
     return mesh, {"map_args": argv[1:], "timing": run.get("timing"), "steps": run.get("steps"),
                   "octree_mb": run.get("octree_mb"), "training": training_health(run)}
 
@@ -466,6 +477,73 @@ def _json_safe(value):
 
 
 # ---------------------------------------------------------------------------------------------
+# One row per process
+
+
+# The rows, most expensive first (so that two workers finish close together); ``refine`` runs in a
+# worker only when row 3 is not in the run (it then trains its own field).
+BY_COST = ["hessian", "refine", "vcycle", "plain", "poisson", "tsdf"]
+
+
+@contextlib.contextmanager
+def _output_to(log: Path | None):
+    """Send this process's stdout and stderr (progress bars included) to ``log``, or leave them."""
+    if log is None:
+        yield
+        return
+    with open(log, "w", buffering=1) as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        yield
+
+
+def make_row(name: str, sim_dir: Path, row_dir: Path, args, cfg, log: Path | None = None) -> dict:
+    """Compute row ``name`` in this process and write ``row_dir``/mesh.ply (``refine`` trains its
+    own field here; :func:`main` refines row 3's mesh instead when it has one). Returns time_s, peak_mb (this process, which runs only this row),
+    rss_start_mb, info and faces. Run in a fresh process per row by :func:`make_rows`."""
+    row_dir.mkdir(parents=True, exist_ok=True)
+    if log is None:
+        print(f"\n=== row {ORDER.index(name) + 1}: {ROWS[name]} ===", flush=True)
+    with _output_to(log):
+        rss_start = PeakRSS.current_mb()
+        t0 = time.perf_counter()
+        with PeakRSS() as mem:
+            if name in LEARNED:
+                mesh, info = run_learned(name, sim_dir, row_dir, args)
+            elif name == "tsdf":
+                mesh, info = run_tsdf(sim_dir, cfg, row_dir)
+            else:
+                mesh, info = run_poisson(sim_dir, cfg, row_dir)
+        time_s = time.perf_counter() - t0
+        if name not in LEARNED:
+            atomic.export_mesh(mesh, row_dir / "mesh.ply")
+    return {"time_s": time_s, "peak_mb": mem.peak_mb, "rss_start_mb": rss_start, "info": info,
+            "faces": int(len(mesh.faces))}
+
+
+def make_rows(todo: list[str], sim_dir: Path, out: Path, args, cfg) -> dict[str, dict]:
+    """:func:`make_row` for each of ``todo``, each in its own process, ``args.jobs`` at a time
+    (with more than one, each row's output goes to its row folder's row.log)."""
+    results = {}
+    order = [n for n in BY_COST if n in todo] if args.jobs > 1 else todo
+    ctx = multiprocessing.get_context("spawn")  # no state shared with this process (threads, torch)
+    with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx,
+                                                max_tasks_per_child=1) as pool:
+        futures = {}
+        for name in order:
+            row_dir = out / "rows" / name
+            log = row_dir / "row.log" if args.jobs > 1 else None
+            if log:
+                print(f"row {ORDER.index(name) + 1} ({ROWS[name]}): queued, output in {log}", flush=True)
+            futures[pool.submit(make_row, name, sim_dir, row_dir, args, cfg, log)] = name
+        for future in concurrent.futures.as_completed(futures):
+            name = futures[future]
+            results[name] = future.result()
+            r = results[name]
+            print(f"row {name}: {r['faces']} faces, {r['time_s']:.1f} s, peak {r['peak_mb']:.0f} MB",
+                  flush=True)
+    return results
+
+
+# ---------------------------------------------------------------------------------------------
 # Main
 
 
@@ -489,6 +567,9 @@ def parse_args(argv=None):
                    help="rows (names or numbers) whose mesh, time and memory are taken from the "
                         "previous run in --out instead of being recomputed (e.g. keep the baselines "
                         "while changing the method); needs the same simulation settings")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="rows computed at once, each in its own process (one core each at "
+                        "trainer.torch_threads 1); row times then include the sharing")
     p.add_argument("--eval-samples", type=int, default=1_000_000,
                    help="points sampled on each mesh and on the ground truth for the metrics")
     return p.parse_args(argv)
@@ -582,54 +663,46 @@ def main(argv=None) -> int:
 
     reuse = [n for n in (_select_rows(args.reuse) if args.reuse else []) if n in names]
     previous = _previous_rows(out, reuse, simulated, _run_settings(args, cfg))
+    rows = {n: {"name": n, "label": ROWS[n], "index": ORDER.index(n) + 1} for n in names}
+    for name in previous:
+        rows[name].update({k: previous[name].get(k) for k in ("time_s", "peak_mb", "rss_start_mb", "info", "faces")},
+                          reused=True)
+        print(f"row {name}: reused from the previous run ({rows[name]['faces']} faces)")
+    if "poisson" in names and "poisson" not in previous:
+        try:
+            import open3d  # noqa: F401
+        except ImportError as exc:
+            rows["poisson"].update(skipped=True, reason=f"open3d cannot be imported ({exc}); not "
+                                                        "installed because it is not in the project's requirements")
+            print(f"row poisson: skipped: {rows['poisson']['reason']}")
+    # row 4 refines row 3's mesh; without row 3 in this run it trains its own field
+    alone = "hessian" not in names
+    todo = [n for n in names if n not in previous and not rows[n].get("skipped")
+            and (n != "refine" or alone)]
+    for name, result in make_rows(todo, sim_dir, out, args, cfg).items():
+        rows[name].update(result)
     meshes: dict[str, trimesh.Trimesh] = {}
-    rows: dict[str, dict] = {}
     for name in names:
-        row = {"name": name, "label": ROWS[name], "index": ORDER.index(name) + 1}
-        rows[name] = row
-        row_dir = out / "rows" / name
-        if name in previous:
-            for key in ("time_s", "peak_mb", "rss_start_mb", "info", "faces"):
-                row[key] = previous[name].get(key)
-            row["reused"] = True
-            meshes[name] = metrics.load_mesh(row_dir / "mesh.ply")
-            print(f"row {name}: reused from the previous run ({len(meshes[name].faces)} faces)")
-            continue
-        if name == "poisson":
-            try:
-                import open3d  # noqa: F401
-            except ImportError as exc:
-                row.update(skipped=True, reason=f"open3d cannot be imported ({exc}); not installed "
-                                                  "because it is not in the project's requirements")
-                print(f"row {name}: skipped: {row['reason']}")
+        row = rows[name]
+        if name == "refine" and name not in todo and name not in previous:
+            if "hessian" not in meshes:
+                row.update(skipped=True, reason="row 3, whose mesh it refines, has no mesh")
                 continue
-        print(f"\n=== row {row['index']}: {row['label']} ===", flush=True)
-        gc.collect()
-        row["rss_start_mb"] = PeakRSS.current_mb()
-        t0 = time.perf_counter()
-        with PeakRSS() as mem:
-            if name == "refine" and "hessian" in meshes:
-                mesh, info = refine_row(meshes["hessian"], cfg, row_dir, rows["hessian"])
-            elif name in LEARNED:
-                mesh, info = run_learned(name, sim_dir, row_dir, args)
-            elif name == "tsdf":
-                mesh, info = run_tsdf(sim_dir, cfg, row_dir)
-            else:
-                mesh, info = run_poisson(sim_dir, cfg, row_dir)
-        row["time_s"] = time.perf_counter() - t0
-        row["peak_mb"] = mem.peak_mb
-        row["info"] = info
-        row["faces"] = int(len(mesh.faces))
-        if name not in LEARNED:
-            atomic.export_mesh(mesh, row_dir / "mesh.ply")
+            print(f"\n=== row {row['index']}: {row['label']} ===", flush=True)
+            t0 = time.perf_counter()
+            with PeakRSS() as mem:
+                mesh, info = refine_row(meshes["hessian"], cfg, out / "rows" / name, rows["hessian"])
+            row.update(time_s=time.perf_counter() - t0, peak_mb=mem.peak_mb, info=info,
+                       faces=int(len(mesh.faces)))
+        elif row.get("skipped"):
+            continue
+        else:
+            mesh = _load_row_mesh(out / "rows" / name)
         if len(mesh.faces) == 0:
             row.update(skipped=True, reason="empty mesh")
             print(f"row {name}: empty mesh")
             continue
         meshes[name] = mesh
-        print(f"row {name}: {len(mesh.faces)} faces, {row['time_s']:.1f} s, peak {mem.peak_mb:.0f} MB "
-              f"(process held {row['rss_start_mb']:.0f} MB when the row started)",
-              flush=True)
 
     if not meshes:
         print("no mesh to evaluate", file=sys.stderr)
@@ -707,9 +780,9 @@ def main(argv=None) -> int:
           "", "Metrics against the ground-truth mesh inside the region every prediction covers "
           f"({len(region.codes)} voxels of {region.voxel} m); F-score threshold {ecfg.threshold} m. "
           "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
-          "(lower is smoother). Time: wall time of the row in this process; peak memory: peak "
-          "resident memory of the process during the row (includes what earlier rows left "
-          "allocated; quality.json has the resident memory at each row's start as rss_start_mb).", "",
+          "(lower is smoother). Time: wall time of the row; peak memory: peak resident memory of "
+          "the row's own process" + (f" ({args.jobs} rows ran at once, sharing the CPU)" if args.jobs > 1 else "")
+          + ".", "",
           "Row 5 is a ray-based projective TSDF written with numpy on the LiDAR rays at the "
           f"mesher's voxel size ({cfg.mesher.resolution} m, truncation 3 voxels), meshed with "
           "scikit-image marching cubes, because Open3D is not in the project's requirements.", "",
