@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import morton
 from .config import SamplingConfig
 
 SURFACE, FREE = 0, 1
@@ -60,9 +61,8 @@ def one_per_voxel(points: torch.Tensor, voxel: float) -> torch.Tensor:
     if n == 0:
         return torch.zeros(0, dtype=torch.long, device=points.device)
     key = torch.floor(points / voxel).long()
-    key -= key.min(dim=0).values  # a scan spans far fewer than 2^21 voxels per axis
-    packed = (key[:, 0] << 42) | (key[:, 1] << 21) | key[:, 2]
-    _, inverse = torch.unique(packed, return_inverse=True)
+    key -= key.min(dim=0).values  # a scan spans far fewer voxels than Morton codes hold per axis
+    _, inverse = torch.unique(morton.encode(key), return_inverse=True)
     first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=points.device)
     first.scatter_reduce_(0, inverse, torch.arange(n, device=points.device), "amin")
     return first.sort().values
@@ -105,7 +105,7 @@ def approach(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig, de
 
     Rays whose hits share a cube of edge ``spacing`` run within ``spacing`` of each other and cross
     the same leaves but for slivers, so only the first of them is traced (a 64-beam street scan:
-    a third of the rays skipped, 0.08 % of the leaves a full trace marks missed).
+    a third of the rays skipped, under 0.1 % of the leaves a full trace marks missed).
 
     Args: points (N,3) world hits (m); origin (3,) sensor position (m); depth (m); spacing (m): the
     largest gap between points along a ray (``FeatureOctree.ray_step``, as for ``surface_band``).
@@ -116,7 +116,7 @@ def approach(points: torch.Tensor, origin: torch.Tensor, cfg: SamplingConfig, de
     traced = one_per_voxel(hits, spacing)
     hits, d, r = hits[traced], d[traced], r[traced]
     t = torch.linspace(0.0, depth, math.ceil(depth / spacing) + 1, device=points.device)  # (S,)
-    t = torch.minimum(t[None, :], r[:, None])  # (N',S): never behind the sensor
+    t = torch.minimum(t[None, :], r[:, None])  # (M,S): never behind the sensor
     return (hits[:, None, :] - d[:, None, :] * t[..., None]).reshape(-1, 3)
 
 
