@@ -346,7 +346,9 @@ def _load_row_mesh(row_dir: Path) -> trimesh.Trimesh:
         return trimesh.Trimesh()
 
 
-def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.Trimesh, dict]:
+def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[int, dict]:
+    """Map the sequence into ``row_dir`` (mesh.ply, run.json); returns the mesh's face count and
+    the row's info (the mesh itself is read once, by the evaluation)."""
     from hessianforge_ros.tools import map as map_tool
     sets, refine = LEARNED[name]
     sets = (CPU_SMALL if args.cpu_small else []) + sets + ["refine.enabled=" + ("true" if refine else "false")]
@@ -361,8 +363,7 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[trimesh.
     if rc != 0:
         raise RuntimeError(f"map exited with code {rc}")
     run = json.loads((row_dir / "run.json").read_text())
-    mesh = _load_row_mesh(row_dir)
-    return mesh, {"map_args": argv[1:], "timing": run.get("timing"), "steps": run.get("steps"),
+    return int(run["mesh"]["faces"]), {"map_args": argv[1:], "timing": run.get("timing"), "steps": run.get("steps"),
                   "octree_mb": run.get("octree_mb"), "training": training_health(run)}
 
 
@@ -497,8 +498,9 @@ def _output_to(log: Path | None):
 
 def make_row(name: str, sim_dir: Path, row_dir: Path, args, cfg, log: Path | None = None) -> dict:
     """Compute row ``name`` in this process and write ``row_dir``/mesh.ply (``refine`` trains its
-    own field here; :func:`main` refines row 3's mesh instead when it has one). Returns time_s, peak_mb (this process, which runs only this row),
-    rss_start_mb, info and faces. Run in a fresh process per row by :func:`make_rows`."""
+    own field here; :func:`main` refines row 3's mesh instead when it has one). Returns time_s,
+    peak_mb (this process, which runs only this row), rss_start_mb, info and faces. Run in a
+    fresh process per row by :func:`make_rows`."""
     row_dir.mkdir(parents=True, exist_ok=True)
     if log is None:
         print(f"\n=== row {ORDER.index(name) + 1}: {ROWS[name]} ===", flush=True)
@@ -507,16 +509,16 @@ def make_row(name: str, sim_dir: Path, row_dir: Path, args, cfg, log: Path | Non
         t0 = time.perf_counter()
         with PeakRSS() as mem:
             if name in LEARNED:
-                mesh, info = run_learned(name, sim_dir, row_dir, args)
-            elif name == "tsdf":
-                mesh, info = run_tsdf(sim_dir, cfg, row_dir)
+                faces, info = run_learned(name, sim_dir, row_dir, args)
             else:
-                mesh, info = run_poisson(sim_dir, cfg, row_dir)
+                run = run_tsdf if name == "tsdf" else run_poisson
+                mesh, info = run(sim_dir, cfg, row_dir)
+                faces = int(len(mesh.faces))
         time_s = time.perf_counter() - t0
         if name not in LEARNED:
             atomic.export_mesh(mesh, row_dir / "mesh.ply")
     return {"time_s": time_s, "peak_mb": mem.peak_mb, "rss_start_mb": rss_start, "info": info,
-            "faces": int(len(mesh.faces))}
+            "faces": faces}
 
 
 def make_rows(todo: list[str], sim_dir: Path, out: Path, args, cfg) -> dict[str, dict]:

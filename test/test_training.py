@@ -160,12 +160,12 @@ def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free(one_scan):
     assert not tr.field.octree.seen_free(hits[valid] + 2.0 * ray[valid] / r[valid]).all()
 
 
-
 def test_one_per_voxel_keeps_the_first_point_of_each_cube_in_input_order():
     pts = torch.tensor([[0.01, 0.0, 0.0], [5.0, 5.0, 5.0], [0.04, 0.02, 0.03], [-0.01, 0.0, 0.0],
                         [5.04, 5.01, 5.0], [0.06, 0.0, 0.0]])
     assert one_per_voxel(pts, 0.05).tolist() == [0, 1, 3, 5]
     assert one_per_voxel(pts[:0], 0.05).numel() == 0
+
 
 def test_gradient_spikes_are_clipped_before_the_optimiser_step():
     # A blow-up of the Hessian term once produced a gradient norm of 1e10; Adam, being scale-free,
