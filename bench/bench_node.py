@@ -35,6 +35,8 @@ from hessianforge_ros.datasets.scene import StreetConfig, make_street  # noqa: E
 from hessianforge_ros.mapper import Mapper  # noqa: E402
 from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
 
+TRAJECTORY = Trajectory()  # the sensor path, from rest (the simulated sweeps and the drift's truth)
+
 
 def simulate(count: int, seed: int):
     """``count`` sweeps [(points (N,3) sensor frame, times (N,), T_world_sensor at the start)].
@@ -44,17 +46,16 @@ def simulate(count: int, seed: int):
     """
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    trajectory = Trajectory()
     lidar = LidarConfig(beams=64, columns=2048)
-    travel = trajectory.speed * count / lidar.rate
-    street = StreetConfig(length=2 * trajectory.start_x + travel, seed=seed,
+    travel = TRAJECTORY.speed * count / lidar.rate
+    street = StreetConfig(length=2 * TRAJECTORY.start_x + travel, seed=seed,
                           pole_spacing=(4.0, 8.0), tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0),
                           building_length=(4.0, 8.0))
     intersector = RayMeshIntersector(make_street(street))
     rng = np.random.default_rng(seed)
     sweeps = []
     for k in range(count):
-        start, end = trajectory.pose(k / lidar.rate), trajectory.pose((k + 1) / lidar.rate)
+        start, end = TRAJECTORY.pose(k / lidar.rate), TRAJECTORY.pose((k + 1) / lidar.rate)
         sweep = scan(intersector, start, lidar, rng, pose_end=end)
         sweeps.append((sweep.points, sweep.times, start))
     return sweeps, lidar.rate
@@ -80,10 +81,14 @@ def run(cfg: MapperConfig, sweeps, rate: float) -> tuple[list[dict], dict]:
               f"{rows[-1]['total_s']:>9.2f}", flush=True)
 
     # Drift from the second scan on: the first has no motion estimate to deskew with, so its
-    # frame (the map frame) is the distorted sweep itself.
+    # frame (the map frame) is the distorted sweep itself. Each estimate is compared with the
+    # true pose at the time it refers to (KISS-ICP deskews to the end of the sweep): against the
+    # sweep-start poses, the 20-scan run from rest read 0.76 m of "drift" that was the extra
+    # distance covered while accelerating (one sweep later at both ends).
     reference = min(1, len(sweeps) - 1)
-    truth = np.linalg.inv(sweeps[reference][2]) @ sweeps[-1][2]
-    estimate = np.linalg.inv(mapper.poses[reference][1]) @ mapper.poses[-1][1]
+    (t_ref, pose_ref), (t_last, pose_last) = mapper.poses[reference], mapper.poses[-1]
+    truth = np.linalg.inv(TRAJECTORY.pose(t_ref)) @ TRAJECTORY.pose(t_last)
+    estimate = np.linalg.inv(pose_ref) @ pose_last
     started = time.perf_counter()
     mesh = mapper.local_mesh()
     mesh_s = time.perf_counter() - started

@@ -162,6 +162,20 @@ def test_simulate_writes_a_kitti_sequence(tmp_path):
     assert np.all(np.abs(world[:, 2]) < 30.0)
 
 
+@pytest.mark.parametrize("distortion", [True, False])
+def test_simulated_point_times_say_whether_the_sensor_moved_in_the_sweep(tmp_path, distortion):
+    """Firing times only with --distortion: a sweep taken from one pose has all its points at the
+    stamp, or odometry would deskew motion that is not in the points."""
+    out = tmp_path / "sim"
+    argv = ["--frames", "2", "--beams", "8", "--columns", "128", "--out", str(out)]
+    assert simulate.main(argv + (["--distortion"] if distortion else [])) == 0
+    times = KittiSequence(out)[1].times
+    if distortion:
+        assert times.min() == 0.0 and 0.09 < times.max() < 0.1
+    else:
+        assert np.all(times == 0.0)
+
+
 def test_simulate_help_and_bag_flag(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         simulate.main(["--help"])
