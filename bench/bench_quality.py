@@ -24,9 +24,10 @@ and two classical baselines:
 
 Every mesh is scored against OUT/sim/gt_mesh.ply with ``metrics.evaluate_mesh`` (F-score threshold
 0.1 m) inside the region that all predictions cover (``metrics.common_region``), so that parts of
-the street no scan saw do not dominate completeness. Smoothness is the mean absolute curvature of
-the mesh at vertices where the ground truth is planar. Writes OUT/quality.md, OUT/quality.json and
-OUT/quality.png (meshes side by side, coloured by their distance to the ground truth).
+the street no scan saw do not dominate completeness, ``--jobs`` meshes at once in worker processes.
+Smoothness is the mean absolute curvature of the mesh at vertices where the ground truth is planar.
+Writes OUT/quality.md, OUT/quality.json and OUT/quality.png (meshes side by side, coloured by
+their distance to the ground truth).
 """
 from __future__ import annotations
 
@@ -421,6 +422,50 @@ def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
     return np.vstack(kept)
 
 
+def evaluate_row(row_dir: Path, gt_path: Path, gt_points: np.ndarray, region, points: np.ndarray,
+                 ecfg, eval_samples: int) -> tuple[dict, tuple | None]:
+    """Score ``row_dir``/mesh.ply inside the common ``region`` (run in a worker process).
+
+    Args: gt_points (G,3) ground-truth samples inside the region; points (P,3) the prediction's
+    samples inside it (for the error figure); ecfg the metrics' settings; eval_samples the least
+    number of points sampled on the cropped prediction.
+    Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts) or
+    ``{"reason": ...}``, and its figure panel (points, distances to the ground truth (P,) m).
+    """
+    mesh = _load_row_mesh(row_dir)
+    cropped = crop_mesh(mesh, region)
+    n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
+    mcfg = dataclasses.replace(ecfg, samples=n_samples)
+    try:
+        result = metrics.evaluate_mesh(cropped, gt_points, mcfg, region=region).to_dict()
+    except ValueError as exc:
+        return {"reason": str(exc)}, None
+    verts = np.asarray(mesh.vertices)
+    flat = metrics.flat_region_mask(verts, metrics.load_mesh(gt_path)) & region.contains(verts)
+    result.update(eval_samples=n_samples, smoothness=metrics.mean_abs_curvature(mesh, flat),
+                  flat_vertices=int(flat.sum()))
+    errors, _ = cKDTree(gt_points).query(points, k=1, workers=-1)
+    return result, (points, errors)
+
+
+def evaluate_rows(names: list[str], out: Path, sim_dir: Path, gt_points: np.ndarray, region,
+                  samples: dict[str, np.ndarray], ecfg, args) -> dict[str, tuple[dict, tuple | None]]:
+    """:func:`evaluate_row` for each row of ``names``, ``args.jobs`` at a time in worker processes
+    (each reads its mesh again: passing a 4M-face mesh costs as much as reading it); results in
+    the order of ``names``."""
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
+        futures = {name: pool.submit(evaluate_row, out / "rows" / name, sim_dir / "gt_mesh.ply",
+                                     gt_points, region, samples[name][region.contains(samples[name])],
+                                     ecfg, args.eval_samples)
+                   for name in names}
+        results = {}
+        for name in names:
+            results[name] = futures[name].result()
+            print(f"row {name}: evaluated", flush=True)
+    return results
+
+
 # ---------------------------------------------------------------------------------------------
 # Reporting
 
@@ -570,8 +615,8 @@ def parse_args(argv=None):
                         "previous run in --out instead of being recomputed (e.g. keep the baselines "
                         "while changing the method); needs the same simulation settings")
     p.add_argument("--jobs", type=int, default=1,
-                   help="rows computed at once, each in its own process (one core each at "
-                        "trainer.torch_threads 1); row times then include the sharing")
+                   help="rows computed (then evaluated) at once, each in its own process (one "
+                        "core each at trainer.torch_threads 1); row times then include the sharing")
     p.add_argument("--eval-samples", type=int, default=1_000_000,
                    help="points sampled on each mesh and on the ground truth for the metrics")
     return p.parse_args(argv)
@@ -720,29 +765,16 @@ def main(argv=None) -> int:
     ecfg = metrics.EvalConfig(threshold=0.1, samples=args.eval_samples, gt_samples=args.eval_samples)
     gt_points = region_samples(gt, region, ecfg.down_sample, seed=ecfg.seed + 1)
     print(f"ground truth: {len(gt_points)} points sampled inside the region", flush=True)
-    gt_tree = cKDTree(gt_points)
     panels = []
-    for name, mesh in meshes.items():
+    for name, (result, panel) in evaluate_rows(list(meshes), out, sim_dir, gt_points, region,
+                                               samples, ecfg, args).items():
         row = rows[name]
-        cropped = crop_mesh(mesh, region)
-        n_samples = max(args.eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
-        mcfg = metrics.EvalConfig(threshold=ecfg.threshold, samples=n_samples,
-                                  gt_samples=ecfg.gt_samples, seed=ecfg.seed)
-        try:
-            m = metrics.evaluate_mesh(cropped, gt_points, mcfg, region=region)
-        except ValueError as exc:
-            row.update(skipped=True, reason=f"evaluation failed: {exc}")
+        if "reason" in result:
+            row.update(skipped=True, reason=f"evaluation failed: {result['reason']}")
             print(f"row {name}: {row['reason']}")
             continue
-        row.update(m.to_dict())
-        row["eval_samples"] = n_samples
-        verts = np.asarray(mesh.vertices)
-        flat = metrics.flat_region_mask(verts, gt) & region.contains(verts)
-        row["smoothness"] = metrics.mean_abs_curvature(mesh, flat)
-        row["flat_vertices"] = int(flat.sum())
-        pts = samples[name][region.contains(samples[name])]
-        err, _ = gt_tree.query(pts, k=1, workers=-1)
-        panels.append((row["label"], pts, err))
+        row.update(result)
+        panels.append((row["label"], *panel))
     eval_s = time.perf_counter() - t0
 
     ordered = [rows[n] for n in names]
