@@ -422,9 +422,9 @@ def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
     return np.vstack(kept)
 
 
-def evaluate_row(row_dir: Path, gt_path: Path, gt_points: np.ndarray, region, points: np.ndarray,
-                 ecfg, eval_samples: int) -> tuple[dict, tuple | None]:
-    """Score ``row_dir``/mesh.ply inside the common ``region`` (run in a worker process).
+def evaluate_row(mesh: trimesh.Trimesh, gt_path: Path, gt_points: np.ndarray, region,
+                 points: np.ndarray, ecfg, eval_samples: int) -> tuple[dict, tuple | None]:
+    """Score a row's ``mesh`` inside the common ``region`` (run in a worker process).
 
     Args: gt_points (G,3) ground-truth samples inside the region; points (P,3) the prediction's
     samples inside it (for the error figure); ecfg the metrics' settings; eval_samples the least
@@ -432,7 +432,6 @@ def evaluate_row(row_dir: Path, gt_path: Path, gt_points: np.ndarray, region, po
     Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts) or
     ``{"reason": ...}``, and its figure panel (points, distances to the ground truth (P,) m).
     """
-    mesh = _load_row_mesh(row_dir)
     cropped = crop_mesh(mesh, region)
     n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
     mcfg = dataclasses.replace(ecfg, samples=n_samples)
@@ -448,20 +447,20 @@ def evaluate_row(row_dir: Path, gt_path: Path, gt_points: np.ndarray, region, po
     return result, (points, errors)
 
 
-def evaluate_rows(names: list[str], out: Path, sim_dir: Path, gt_points: np.ndarray, region,
+def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt_path: Path, gt_points: np.ndarray, region,
                   samples: dict[str, np.ndarray], ecfg, args) -> dict[str, tuple[dict, tuple | None]]:
-    """:func:`evaluate_row` for each row of ``names``, ``args.jobs`` at a time in worker processes
-    (each reads its mesh again: passing a 4M-face mesh costs as much as reading it); results in
-    the order of ``names``."""
+    """:func:`evaluate_row` for each of the rows' ``meshes``, ``args.jobs`` at a time in worker
+    processes (a 4M-face mesh pickles in well under a second; reading its PLY again takes
+    seconds); results in the order of ``meshes``."""
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
-        futures = {name: pool.submit(evaluate_row, out / "rows" / name, sim_dir / "gt_mesh.ply",
-                                     gt_points, region, samples[name][region.contains(samples[name])],
-                                     ecfg, args.eval_samples)
-                   for name in names}
+        futures = {name: pool.submit(evaluate_row, mesh, gt_path, gt_points, region,
+                                     samples[name][region.contains(samples[name])], ecfg,
+                                     args.eval_samples)
+                   for name, mesh in meshes.items()}
         results = {}
-        for name in names:
-            results[name] = futures[name].result()
+        for name, future in futures.items():
+            results[name] = future.result()
             print(f"row {name}: evaluated", flush=True)
     return results
 
@@ -766,7 +765,7 @@ def main(argv=None) -> int:
     gt_points = region_samples(gt, region, ecfg.down_sample, seed=ecfg.seed + 1)
     print(f"ground truth: {len(gt_points)} points sampled inside the region", flush=True)
     panels = []
-    for name, (result, panel) in evaluate_rows(list(meshes), out, sim_dir, gt_points, region,
+    for name, (result, panel) in evaluate_rows(meshes, sim_dir / "gt_mesh.ply", gt_points, region,
                                                samples, ecfg, args).items():
         row = rows[name]
         if "reason" in result:
