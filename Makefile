@@ -68,7 +68,7 @@ $(BENCH_STAMP): $(STAMP) requirements-bench.txt
 bench: build
 	$(IN_ENV) for b in engine mesher refine node; do python bench/bench_$$b.py --out out/bench || exit 1; done
 
-# The README's quality table (~47 min on 2 cores: two rows at a time, one per core); bench_quality.py --help for full-size runs.
+# The README's quality table (~46 min on 2 cores: two rows at a time, one per core); bench_quality.py --help for full-size runs.
 bench-quality: build $(BENCH_STAMP)
 	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 100 --columns 1024 \
 	  --params params/offline_cpu.yaml --jobs 2
