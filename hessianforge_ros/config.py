@@ -113,9 +113,10 @@ class TrainerConfig:
     learning_rate: float = _f(0.01, "Adam learning rate for features and decoder", min=0.0,
                               min_exclusive=True)
     decoder_weight_decay: float = _f(0.0, "L2 decay on decoder weights", min=0.0)
-    hessian_grad_ratio: float = _f(0.5, "the Hessian term's gradient is scaled down, when needed, to at most "
-                                        "this fraction of the data terms' gradient norm (0: off); without "
-                                        "it the term's feedback through the decoder blew the field up", min=0.0)
+    hessian_grad_ratio: float = _f(0.02, "the Hessian term's gradient is scaled down, when needed, to at most "
+                                         "this fraction of the data terms' gradient norm (0: off); without "
+                                         "it the term's feedback through the decoder blew the field up; "
+                                         "0.1 and 0.5 cost accuracy on the street (README)", min=0.0)
     max_grad_norm: float = _f(10.0, "clip the gradient's total norm to this before each step (0: off); "
                                     "steady-state norms are 1-3, a Hessian-term blow-up reached 1e10", min=0.0)
     final_steps: int = _f(0, "optimiser steps over the whole replay buffer after the last scan, the "
