@@ -422,15 +422,15 @@ def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
     return np.vstack(kept)
 
 
-def evaluate_row(mesh: trimesh.Trimesh, gt_path: Path, gt_points: np.ndarray, region,
-                 points: np.ndarray, ecfg, eval_samples: int) -> tuple[dict, tuple | None]:
+def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,
+                 eval_samples: int) -> dict:
     """Score a row's ``mesh`` inside the common ``region`` (run in a worker process).
 
-    Args: gt_points (G,3) ground-truth samples inside the region; points (P,3) the prediction's
-    samples inside it (for the error figure); ecfg the metrics' settings; eval_samples the least
-    number of points sampled on the cropped prediction.
-    Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts) or
-    ``{"reason": ...}``, and its figure panel (points, distances to the ground truth (P,) m).
+    Args: gt the ground-truth mesh (for the flat-ground mask); gt_points (G,3) its samples inside
+    the region; ecfg the metrics' settings; eval_samples the least number of points sampled on the
+    cropped prediction.
+    Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts), or
+    ``{"reason": ...}`` when the evaluation fails.
     """
     cropped = crop_mesh(mesh, region)
     n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
@@ -438,25 +438,22 @@ def evaluate_row(mesh: trimesh.Trimesh, gt_path: Path, gt_points: np.ndarray, re
     try:
         result = metrics.evaluate_mesh(cropped, gt_points, mcfg, region=region).to_dict()
     except ValueError as exc:
-        return {"reason": str(exc)}, None
+        return {"reason": str(exc)}
     verts = np.asarray(mesh.vertices)
-    flat = metrics.flat_region_mask(verts, metrics.load_mesh(gt_path)) & region.contains(verts)
+    flat = metrics.flat_region_mask(verts, gt) & region.contains(verts)
     result.update(eval_samples=n_samples, smoothness=metrics.mean_abs_curvature(mesh, flat),
                   flat_vertices=int(flat.sum()))
-    errors, _ = cKDTree(gt_points).query(points, k=1, workers=-1)
-    return result, (points, errors)
+    return result
 
 
-def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt_path: Path, gt_points: np.ndarray, region,
-                  samples: dict[str, np.ndarray], ecfg, args) -> dict[str, tuple[dict, tuple | None]]:
+def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, gt_points: np.ndarray,
+                  region, ecfg, args) -> dict[str, dict]:
     """:func:`evaluate_row` for each of the rows' ``meshes``, ``args.jobs`` at a time in worker
     processes (a 4M-face mesh pickles in well under a second; reading its PLY again takes
     seconds); results in the order of ``meshes``."""
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
-        futures = {name: pool.submit(evaluate_row, mesh, gt_path, gt_points, region,
-                                     samples[name][region.contains(samples[name])], ecfg,
-                                     args.eval_samples)
+        futures = {name: pool.submit(evaluate_row, mesh, gt, gt_points, region, ecfg, args.eval_samples)
                    for name, mesh in meshes.items()}
         results = {}
         for name, future in futures.items():
@@ -764,16 +761,18 @@ def main(argv=None) -> int:
     ecfg = metrics.EvalConfig(threshold=0.1, samples=args.eval_samples, gt_samples=args.eval_samples)
     gt_points = region_samples(gt, region, ecfg.down_sample, seed=ecfg.seed + 1)
     print(f"ground truth: {len(gt_points)} points sampled inside the region", flush=True)
+    gt_tree = cKDTree(gt_points)  # for the error figure, built once
     panels = []
-    for name, (result, panel) in evaluate_rows(meshes, sim_dir / "gt_mesh.ply", gt_points, region,
-                                               samples, ecfg, args).items():
+    for name, result in evaluate_rows(meshes, gt, gt_points, region, ecfg, args).items():
         row = rows[name]
         if "reason" in result:
             row.update(skipped=True, reason=f"evaluation failed: {result['reason']}")
             print(f"row {name}: {row['reason']}")
             continue
         row.update(result)
-        panels.append((row["label"], *panel))
+        pts = samples[name][region.contains(samples[name])]
+        err, _ = gt_tree.query(pts, k=1, workers=-1)
+        panels.append((row["label"], pts, err))
     eval_s = time.perf_counter() - t0
 
     ordered = [rows[n] for n in names]

@@ -26,10 +26,6 @@
       steps_per_scan: 40
       batch_size: 2048
       torch_threads: 1
-      # the term's gradient at most 2 % of the data's (30 scans, C-L1 / flat-ground curvature: term off
-      # 0.0276 / 0.74, 0.01: 0.0276 / 0.67, 0.02: 0.0277 / 0.58, 0.05: 0.0282 / 0.60, 0.1: 0.0285 / 0.70;
-      # 0.5 had loss episodes over 100 scans)
-      hessian_grad_ratio: 0.02
       # 400 final steps on 30 scans: C-L1 -6 %, flat ground 20 % smoother; 1000 for the 100-scan street
       final_steps: 1000
     mesher:
