@@ -18,8 +18,9 @@ and two classical baselines:
 
 5. ``tsdf``    ray-based TSDF fusion at the mesher's voxel size, written with numpy in this file
                (projective truncated SDF along each LiDAR ray, weighted averages in a sparse voxel
-               hash, marching cubes from scikit-image); Open3D is not among the project's
-               requirements, so its TSDF integrator is not used
+               hash, marching cubes from scikit-image), i.e. VDBFusion's integration of LiDAR
+               rays; Open3D's TSDF integrator takes pinhole depth images only, which would mean
+               re-projecting each 360 degree scan into virtual cameras (and resampling its rays)
 6. ``poisson`` screened Poisson reconstruction, only when ``import open3d`` works
 
 Every mesh is scored against OUT/sim/gt_mesh.ply with ``metrics.evaluate_mesh`` (F-score threshold
@@ -308,7 +309,8 @@ def run_tsdf(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dict]:
         tsdf.integrate(points, origin)
     mesh = tsdf.mesh(block=cfg.mesher.block_cells, min_component_faces=cfg.mesher.min_component_faces)
     info = {"voxel_m": voxel, "truncation_m": 3.0 * voxel, "voxels": int(len(tsdf.codes)),
-            "note": "ray-based projective TSDF in numpy (Open3D is not in the project's requirements)"}
+            "note": "ray-based projective TSDF in numpy (VDBFusion-like ray integration; Open3D's "
+                    "integrator takes pinhole depth images only)"}
     return mesh, info
 
 
@@ -702,7 +704,7 @@ def main(argv=None) -> int:
     cfg = load_config(args.params, overrides=overrides)
     gt = metrics.load_mesh(sim_dir / "gt_mesh.ply")
     print("TSDF row: ray-based projective TSDF written with numpy on the LiDAR rays "
-          "(Open3D is not in the project's requirements)")
+          "(as VDBFusion integrates them; Open3D's integrator takes pinhole depth images only)")
 
     reuse = [n for n in (_select_rows(args.reuse) if args.reuse else []) if n in names]
     previous = _previous_rows(out, reuse, simulated, _run_settings(args, cfg))
@@ -715,8 +717,8 @@ def main(argv=None) -> int:
         try:
             import open3d  # noqa: F401
         except ImportError as exc:
-            rows["poisson"].update(skipped=True, reason=f"open3d cannot be imported ({exc}); not "
-                                                        "installed because it is not in the project's requirements")
+            rows["poisson"].update(skipped=True, reason=f"open3d cannot be imported ({exc}); it is "
+                                                        "in requirements-bench.txt, which make bench-quality installs")
             print(f"row poisson: skipped: {rows['poisson']['reason']}")
     # row 4 refines row 3's mesh; without row 3 in this run it trains its own field
     alone = "hessian" not in names
@@ -817,7 +819,9 @@ def main(argv=None) -> int:
           + ".", "",
           "Row 5 is a ray-based projective TSDF written with numpy on the LiDAR rays at the "
           f"mesher's voxel size ({cfg.mesher.resolution} m, truncation 3 voxels), meshed with "
-          "scikit-image marching cubes, because Open3D is not in the project's requirements.", "",
+          "scikit-image marching cubes: VDBFusion's way of fusing LiDAR rays (Open3D's TSDF "
+          "integrator takes pinhole depth images only, so each scan would have to be re-projected "
+          "into virtual cameras).", "",
           text, "", *lines, *skipped, "",
           f"Simulation {sim_s:.1f} s, evaluation {eval_s:.1f} s, total {total_s:.1f} s.", ""]
     result = {"settings": settings, "rows": [_json_safe(r) for r in ordered],
