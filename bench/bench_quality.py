@@ -61,6 +61,8 @@ ROWS = {
     "poisson": "screened Poisson (Open3D)",
 }
 ORDER = list(ROWS)
+TSDF_NOTE = ("ray-based projective TSDF written with numpy on the LiDAR rays, as VDBFusion integrates "
+             "them (Open3D's TSDF integrator takes pinhole depth images only)")
 LEARNED = {
     "plain": (["decoder.kind=plain", "loss.hessian_mode='off'"], False),
     "vcycle": (["decoder.kind=vcycle", "loss.hessian_mode='off'"], False),
@@ -309,8 +311,7 @@ def run_tsdf(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dict]:
         tsdf.integrate(points, origin)
     mesh = tsdf.mesh(block=cfg.mesher.block_cells, min_component_faces=cfg.mesher.min_component_faces)
     info = {"voxel_m": voxel, "truncation_m": 3.0 * voxel, "voxels": int(len(tsdf.codes)),
-            "note": "ray-based projective TSDF in numpy (VDBFusion-like ray integration; Open3D's "
-                    "integrator takes pinhole depth images only)"}
+            "note": TSDF_NOTE}
     return mesh, info
 
 
@@ -703,8 +704,7 @@ def main(argv=None) -> int:
         overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in CPU_SMALL)}
     cfg = load_config(args.params, overrides=overrides)
     gt = metrics.load_mesh(sim_dir / "gt_mesh.ply")
-    print("TSDF row: ray-based projective TSDF written with numpy on the LiDAR rays "
-          "(as VDBFusion integrates them; Open3D's integrator takes pinhole depth images only)")
+    print(f"TSDF row: {TSDF_NOTE}")
 
     reuse = [n for n in (_select_rows(args.reuse) if args.reuse else []) if n in names]
     previous = _previous_rows(out, reuse, simulated, _run_settings(args, cfg))
