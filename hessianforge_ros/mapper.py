@@ -102,10 +102,11 @@ class Mapper:
         write_poses_kitti(path, np.stack([p for _, p in self.poses]) if self.poses else np.zeros((0, 4, 4)))
 
     def save_checkpoint(self, path: str | Path) -> None:
-        """Octree, decoder, replay buffer, poses and settings, for continuing later (torch.save)."""
+        """Octree, decoder, training state (replay buffer, Adam's moments, generators, hit map),
+        poses and settings, for continuing later as if never stopped (torch.save)."""
         with self.trainer.lock:
             state = {"config": to_flat(self.cfg), "field": self.trainer.field.state(),
-                     "replay": self.trainer.replay.state(),
+                     "trainer": self.trainer.state(),
                      "poses": [(s, p.tolist()) for s, p in self.poses]}
         with atomic.atomic_path(path) as tmp:
             torch.save(state, tmp)
@@ -124,7 +125,10 @@ class Mapper:
         cfg.octree, cfg.decoder = saved.octree, saved.decoder
         field = NeuralSDF.from_state(state["field"], pick_device(cfg.trainer.device))
         mapper = cls(cfg, use_odometry, field)
-        mapper.trainer.replay.load_state(state["replay"])
+        if "trainer" in state:
+            mapper.trainer.load_state(state["trainer"])
+        else:  # saved before the training state was: Adam starts afresh, the hit map empty
+            mapper.trainer.replay.load_state(state["replay"])
         mapper.poses = [(s, np.array(p)) for s, p in state["poses"]]
         if mapper.odometry is not None and mapper.poses:
             mapper.odometry.icp.last_pose = mapper.poses[-1][1].copy()

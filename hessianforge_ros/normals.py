@@ -86,6 +86,15 @@ class HitMap:
         near = np.linalg.norm(pts - np.asarray(origin, dtype=np.float64).reshape(1, 3), axis=1) <= self.radius
         self.points, self._keys = pts[near], keys[near]
 
+    def load(self, points: np.ndarray) -> None:
+        """Replace the map by ``points`` (M,3) m, e.g. a checkpoint's; of several points in one voxel
+        the first is kept, and the order is kept (the next ``add`` applies the radius)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        points = points[np.isfinite(points).all(axis=1)]
+        _, first = np.unique(self._key(points), return_index=True)
+        self.points = points[np.sort(first)]
+        self._keys = self._key(self.points)
+
 
 def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: float,
                       index: np.ndarray | None = None, support: np.ndarray | None = None) -> np.ndarray:

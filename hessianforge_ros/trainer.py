@@ -7,6 +7,9 @@ scans: when the octree's feature matrices grow, their moment estimates are carri
 
 Thread safety: every mutation and step holds ``lock``; ``snapshot()`` takes it briefly to copy the
 field, so a mesher thread can work on a consistent copy while training goes on.
+
+Checkpoints: ``state`` / ``load_state`` carry everything besides the field that the next step
+depends on, so a restored trainer continues as this one would.
 """
 from __future__ import annotations
 
@@ -140,12 +143,58 @@ class Trainer:
     def _parameters(self) -> list[torch.nn.Parameter]:
         return [p for group in self.optimizer.param_groups for p in group["params"]]
 
+    # ------------------------------------------------------------------ checkpoints
+    def state(self) -> dict:
+        """What besides the field a trainer needs to go on as this one would (for checkpoints):
+        the replay buffer, Adam's moments (feature rows up to the octree's counts, not the spare
+        capacity), the sample generator, torch's global generator (new feature rows are drawn
+        from it; ``__init__`` seeds it) and the hit map's points. Plain tensors and arrays."""
+        with self.lock:
+            rows = list(self.field.octree.counts) + [None] * len(self.optimizer.param_groups[1]["params"])
+            adam = []
+            for p, n in zip(self._parameters(), rows):
+                moments = self.optimizer.state.get(p)
+                adam.append({key: value[:n].clone() if key != "step" else value.clone()
+                             for key, value in moments.items()} if moments else None)
+            return {"replay": self.replay.state(), "adam": adam,
+                    "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
+                    "hit_map": None if self.hit_map is None else self.hit_map.points.copy()}
+
+    def load_state(self, state: dict) -> None:
+        """Restore what :meth:`state` saved, into a trainer built on the saved field.
+
+        Raises ValueError if the optimiser's parameters do not match the saved ones.
+        """
+        params = self._parameters()
+        if len(state["adam"]) != len(params):
+            raise ValueError(f"optimiser state for {len(state['adam'])} parameters, this field has {len(params)}")
+        with self.lock:
+            self.replay.load_state(state["replay"])
+            for p, saved in zip(params, state["adam"]):
+                if not saved:
+                    continue
+                moments = {"step": saved["step"].clone()}
+                for key in ("exp_avg", "exp_avg_sq"):
+                    value = saved[key].to(p.device)
+                    if value.shape[0] > p.shape[0] or value.shape[1:] != p.shape[1:]:
+                        raise ValueError(f"saved {key} of shape {tuple(value.shape)} does not fit a "
+                                         f"parameter of shape {tuple(p.shape)}")
+                    moments[key] = torch.zeros_like(p)
+                    moments[key][: value.shape[0]] = value
+                self.optimizer.state[p] = moments
+            self.generator.set_state(state["generator"])
+            torch.set_rng_state(state["torch_rng"])
+            if self.hit_map is not None and state["hit_map"] is not None:
+                self.hit_map.load(state["hit_map"])
+
     # ------------------------------------------------------------------ optimisation
     def _batch(self, replay_only: bool = False) -> Samples:
         b = self.cfg.trainer.batch_size
+        cur = self.current
+        if cur is None or len(cur) == 0:  # restored from a checkpoint, no scan since
+            return self.replay.draw(b, self.generator)
         share = 1.0 if replay_only else self.cfg.trainer.replay_fraction
         n_replay = int(round(b * share)) if len(self.replay) else 0
-        cur = self.current
         idx = torch.randint(len(cur), (b - n_replay,), generator=self.generator).to(self.device)
         return Samples.cat([cur.select(idx), self.replay.draw(n_replay, self.generator)])
 
@@ -176,7 +225,7 @@ class Trainer:
         """One optimiser step on a mixed batch (or one drawn from the replay buffer alone);
         returns the loss terms as floats."""
         with self.lock:
-            if self.current is None or len(self.current) == 0:
+            if (self.current is None or len(self.current) == 0) and len(self.replay) == 0:
                 return {}
             t0 = time.perf_counter()
             terms = self.losses(self._batch(replay_only))

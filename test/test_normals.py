@@ -88,6 +88,15 @@ def test_hit_map_keeps_the_first_point_per_voxel_within_the_radius():
     np.testing.assert_allclose(m.points, [[9.0, 0.0, 0.0]])
 
 
+def test_a_loaded_hit_map_keeps_order_and_one_point_per_voxel_and_goes_on_as_before():
+    saved = np.array([[1.1, 0.0, 0.0], [0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [np.inf, 0.0, 0.0]])
+    m = HitMap(voxel=0.5, radius=10.0)
+    m.load(saved)
+    np.testing.assert_allclose(m.points, [[1.1, 0.0, 0.0], [0.1, 0.1, 0.1]])
+    m.add(np.array([[0.3, 0.3, 0.3], [2.6, 0.0, 0.0]]), np.zeros(3))  # its voxels count as taken
+    np.testing.assert_allclose(m.points, [[1.1, 0.0, 0.0], [0.1, 0.1, 0.1], [2.6, 0.0, 0.0]])
+
+
 def test_hit_map_resolves_far_ground_that_one_scan_sees_as_rings():
     lidar = dict(noise=0.02, max_range=30.0, beams=16, columns=2048)  # rings metres apart out there
     hits, _ = scenes.scan(ORIGIN, **lidar)

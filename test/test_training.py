@@ -122,6 +122,50 @@ def test_snapshot_is_independent_of_further_training():
     assert not torch.allclose(tr.field.query(q)[0], before, equal_nan=True)
 
 
+def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_path):
+    # Checkpoint after two scans; the original and its restored copy then take the same third scan.
+    # One process holds both, so each continues from the same state of torch's global generator
+    # (a real resume restores it from the file). Without Adam's moments (checkpoints before they
+    # were saved) the first steps after a restart are full-size and the two fields part.
+    from hessianforge_ros.mapper import Mapper
+    settings = {"loss.hessian_mode": "hybrid", "trainer.steps_per_scan": 10, "sampling.rays_per_scan": 2000}
+    rng = np.random.default_rng(5)
+    scans = [scenes.scan(o, noise=0.01, rng=rng, max_range=8.0)[0] for o in TRAJECTORY[:3]]
+
+    def feed(mapper, i):  # scan i in the sensor frame, with its pose
+        pose = np.eye(4)
+        pose[:3, 3] = TRAJECTORY[i]
+        mapper.process((scans[i] - TRAJECTORY[i]).astype(np.float32), pose=pose)
+
+    original = Mapper(small_config(**settings), use_odometry=False)
+    for i in range(2):
+        feed(original, i)
+    original.save_checkpoint(tmp_path / "map.pt")
+    restored, stale, idle = (Mapper.from_checkpoint(tmp_path / "map.pt", small_config(**settings), False)
+                             for _ in range(3))
+    stale.trainer.optimizer.state.clear()
+    rng_state = torch.get_rng_state()
+    assert len(restored.trainer.hit_map.points) == len(original.trainer.hit_map.points) > 0
+    fields = {}
+    for name, mapper in (("original", original), ("restored", restored), ("stale", stale)):
+        torch.set_rng_state(rng_state)
+        feed(mapper, 2)
+        fields[name] = mapper.trainer.field
+    probe = torch.from_numpy(np.concatenate(scans).astype(np.float32)[::7])
+    probe = torch.cat([probe, probe + 0.05])
+    sdf = {name: f.query(probe)[0] for name, f in fields.items()}
+    inside = fields["original"].query(probe)[1]
+    diff = {name: (sdf[name] - sdf["original"])[inside].abs() for name in ("restored", "stale")}
+    resumed, restarted = (float(diff[name].max()) for name in ("restored", "stale"))
+    print(f"SDF difference to the uninterrupted run (largest, median): restored {resumed:.2e}, "
+          f"{float(diff['restored'].median()):.2e} m; with fresh Adam moments {restarted:.2e}, "
+          f"{float(diff['stale'].median()):.2e} m")
+    assert resumed < 1e-5 and restarted > 100 * 1e-5
+    assert np.array_equal(restored.trainer.hit_map.points, original.trainer.hit_map.points)
+    # a restored map can be finished (final steps) before any new scan arrives
+    assert {"bce", "eikonal"} <= set(idle.trainer.consolidate(2))
+
+
 @pytest.fixture(scope="module")
 def one_scan():
     """A trainer after one noiseless scan of which 200 rays were drawn: (trainer, hits (N,3),
