@@ -39,6 +39,7 @@ import dataclasses
 import json
 import math
 import multiprocessing
+import numbers
 import os
 import sys
 import threading
@@ -70,6 +71,7 @@ LEARNED = {
     "refine": (["decoder.kind=vcycle", "loss.hessian_mode=hybrid"], True),
 }
 ABLATION = ["plain", "vcycle", "hessian", "refine"]
+AIM_F_MARGIN = 2.0  # F-score points above the best baseline that the full method aims at
 # The settings each baseline reads (run_tsdf, run_poisson); a learned row depends on all of them.
 # --reuse of a baseline compares only these, so a new engine setting does not re-make it.
 BASELINE_SETTINGS = {
@@ -476,8 +478,12 @@ COLUMNS = [("accuracy_cm", "Acc. (cm)", 2), ("completeness_cm", "Comp. (cm)", 2)
            ("peak_mb", "Peak mem (MB)", 0)]
 
 
+def _finite(value) -> bool:
+    return isinstance(value, numbers.Real) and math.isfinite(value)
+
+
 def _fmt(value, digits):
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+    if not _finite(value):
         return "n/a"
     return f"{value:.{digits}f}"
 
@@ -496,16 +502,37 @@ def table(rows: list[dict]) -> str:
 
 
 def comparisons(rows: dict[str, dict]) -> list[dict]:
+    """The issue's targets, each {what, before, after, met, verdict}: every ablation row lowers
+    Chamfer-L1; the full method's F-score is at least the TSDF's, and aims at AIM_F_MARGIN points
+    above the best baseline's; its flat ground is smoother than every baseline's. ``rows`` holds
+    the rows that were made (not skipped)."""
     out = []
-    done = [n for n in ABLATION if n in rows and not rows[n].get("skipped")]
+
+    def add(what, before, after, met, words=("improved", "did NOT improve")):
+        out.append({"what": what, "before": before, "after": after, "met": bool(met),
+                    "verdict": words[0] if met else words[1]})
+
+    done = [n for n in ABLATION if n in rows]
     for prev, cur in zip(done, done[1:]):
         a, b = rows[prev]["chamfer_l1_m"], rows[cur]["chamfer_l1_m"]
-        out.append({"what": f"{ROWS[cur]} vs {ROWS[prev]}: Chamfer-L1", "before": a, "after": b,
-                    "improved": bool(b < a)})
-    if "refine" in rows and "tsdf" in rows and not rows["tsdf"].get("skipped"):
-        a, b = rows["tsdf"]["f_score"], rows["refine"]["f_score"]
-        out.append({"what": "full method vs TSDF: F-score", "before": a, "after": b,
-                    "improved": bool(b > a)})
+        add(f"{ROWS[cur]} vs {ROWS[prev]}: Chamfer-L1", a, b, b < a)
+    baselines = [n for n in BASELINE_SETTINGS if n in rows]
+    if "refine" not in rows or not baselines:
+        return out
+    full = rows["refine"]
+    if "tsdf" in rows:
+        add("full method vs TSDF: F-score", rows["tsdf"]["f_score"], full["f_score"],
+            full["f_score"] >= rows["tsdf"]["f_score"], ("met", "NOT met"))
+    best = max(baselines, key=lambda n: rows[n]["f_score"])
+    add(f"full method vs the best baseline ({ROWS[best]}): F-score, aim +{AIM_F_MARGIN:g} points",
+        rows[best]["f_score"], full["f_score"], full["f_score"] >= rows[best]["f_score"] + AIM_F_MARGIN,
+        ("aim met", "aim NOT met"))
+    curved = [n for n in baselines if _finite(rows[n].get("smoothness"))]
+    if curved and _finite(full.get("smoothness")):
+        smoothest = min(curved, key=lambda n: rows[n]["smoothness"])
+        add(f"full method vs the smoothest baseline ({ROWS[smoothest]}): flat-ground curvature (1/m)",
+            rows[smoothest]["smoothness"], full["smoothness"], full["smoothness"] < rows[smoothest]["smoothness"],
+            ("smoother: met", "NOT smoother"))
     return out
 
 
@@ -782,8 +809,7 @@ def main(argv=None) -> int:
     comps = comparisons({n: r for n, r in rows.items() if not r.get("skipped")})
     lines = []
     for c in comps:
-        verdict = "improved" if c["improved"] else "did NOT improve"
-        lines.append(f"- {c['what']}: {_fmt(c['before'], 4)} -> {_fmt(c['after'], 4)}: {verdict}")
+        lines.append(f"- {c['what']}: {_fmt(c['before'], 4)} -> {_fmt(c['after'], 4)}: {c['verdict']}")
     for r in ordered:
         health = (r.get("info") or {}).get("training")
         if health:
