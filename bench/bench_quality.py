@@ -428,22 +428,27 @@ def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
 
 
 def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,
-                 eval_samples: int) -> dict:
+                 eval_samples: int, surfaces: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Score a row's ``mesh`` inside the common ``region`` (run in a worker process).
 
     Args: gt the ground-truth mesh (for the flat-ground mask); gt_points (G,3) its samples inside
     the region; ecfg the metrics' settings; eval_samples the least number of points sampled on the
-    cropped prediction.
-    Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts), or
+    cropped prediction; surfaces, from :func:`surface_points`, to score each kind of surface too.
+    Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts, and
+    ``by_surface``: {kind: {gt_share, accuracy_cm, completeness_cm, precision, recall}}), or
     ``{"reason": ...}`` when the evaluation fails.
     """
     cropped = crop_mesh(mesh, region)
     n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
     mcfg = dataclasses.replace(ecfg, samples=n_samples)
     try:
-        result = metrics.evaluate_mesh(cropped, gt_points, mcfg, region=region).to_dict()
+        pred_points, gt_kept = metrics.prepare_points(cropped, gt_points, mcfg, region)
+        d_pred, d_gt = metrics.nearest_distances(pred_points, gt_kept)
+        result = metrics.metrics_from_distances(d_pred, d_gt, mcfg).to_dict()
     except ValueError as exc:
         return {"reason": str(exc)}
+    if surfaces is not None:
+        result["by_surface"] = by_surface(pred_points, gt_kept, d_pred, d_gt, surfaces, mcfg)
     verts = np.asarray(mesh.vertices)
     flat = metrics.flat_region_mask(verts, gt) & region.contains(verts)
     result.update(eval_samples=n_samples, smoothness=metrics.mean_abs_curvature(mesh, flat),
@@ -451,14 +456,56 @@ def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarr
     return result
 
 
+SURFACES = ["road", "sidewalks", "buildings", "cars", "trees", "poles"]
+
+
+def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Points spread over each kind of the simulated street's surface, to give any point the kind
+    of its nearest one: ``(K, 3)`` float32 (about one per ``spacing``^2, m) and ``(K,)`` int8
+    indices into SURFACES. The ground splits at half the curb height: road below, sidewalks (with
+    the curbs' upper half) above."""
+    from hessianforge_ros.datasets.scene import StreetConfig, street_parts
+    street = StreetConfig(**json.loads((sim_dir / "scene.json").read_text())["street"])
+    points, kinds = [], []
+    for name, part in street_parts(street).items():
+        p = metrics.sample_mesh(part, max(1, int(math.ceil(part.area / spacing**2))), seed=2)
+        if name == "ground":
+            k = np.where(p[:, 2] > street.curb_height / 2, SURFACES.index("sidewalks"), SURFACES.index("road"))
+        else:
+            k = np.full(len(p), SURFACES.index(name))
+        points.append(p.astype(np.float32))
+        kinds.append(k.astype(np.int8))
+    return np.concatenate(points), np.concatenate(kinds)
+
+
+def by_surface(pred_points: np.ndarray, gt_points: np.ndarray, d_pred: np.ndarray, d_gt: np.ndarray,
+               surfaces: tuple[np.ndarray, np.ndarray], ecfg) -> dict[str, dict]:
+    """The metrics of each kind of surface: prediction points (P,3) and their distances (P,) count
+    for the kind of surface nearest to them, GT points (G,3) and theirs (G,) for their own.
+    gt_share is the kind's share of the GT points."""
+    points, kinds = surfaces
+    tree = cKDTree(points)
+    k_pred, k_gt = (kinds[tree.query(p, k=1, workers=-1)[1]] for p in (pred_points, gt_points))
+    out = {}
+    for i, name in enumerate(SURFACES):
+        on_pred, on_gt = k_pred == i, k_gt == i
+        if on_pred.any() and on_gt.any():
+            m = metrics.metrics_from_distances(d_pred[on_pred], d_gt[on_gt], ecfg)
+            out[name] = {"gt_share": float(on_gt.mean()), "accuracy_cm": m.accuracy_cm,
+                         "completeness_cm": m.completeness_cm, "precision": m.precision,
+                         "recall": m.recall}
+    return out
+
+
 def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, gt_points: np.ndarray,
-                  region, ecfg, args) -> dict[str, dict]:
+                  region, ecfg, args, surfaces=None) -> dict[str, dict]:
     """:func:`evaluate_row` for each of the rows' ``meshes``, ``args.jobs`` at a time in worker
     processes (a 4M-face mesh pickles in well under a second; reading its PLY again takes
     seconds); results in the order of ``meshes``."""
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
-        futures = {name: pool.submit(evaluate_row, mesh, gt, gt_points, region, ecfg, args.eval_samples)
+        futures = {name: pool.submit(evaluate_row, mesh, gt, gt_points, region, ecfg, args.eval_samples,
+                                     surfaces)
                    for name, mesh in meshes.items()}
         results = {}
         for name, future in futures.items():
@@ -498,6 +545,22 @@ def table(rows: list[dict]) -> str:
             continue
         lines.append(f"| {r['index']} | {r['label']} | "
                      + " | ".join(_fmt(r.get(key), d) for key, _, d in COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def surface_table(rows: list[dict]) -> str:
+    """Accuracy (cm) / recall (%) of each row on each kind of surface (rows scored per surface)."""
+    scored = [r for r in rows if r.get("by_surface")]
+    if not scored:
+        return ""
+    share = {k: v["gt_share"] for k, v in scored[0]["by_surface"].items()}
+    kinds = [k for k in SURFACES if k in share]
+    lines = ["| # | Method | " + " | ".join(f"{k} ({100 * share[k]:.1f} %)" for k in kinds) + " |",
+             "|---|---|" + "---:|" * len(kinds)]
+    for r in scored:
+        cells = [f"{_fmt(s['accuracy_cm'], 2)} / {_fmt(s['recall'], 1)}" if (s := r["by_surface"].get(k)) else "n/a"
+                 for k in kinds]
+        lines.append(f"| {r['index']} | {r['label']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -792,7 +855,8 @@ def main(argv=None) -> int:
     print(f"ground truth: {len(gt_points)} points sampled inside the region", flush=True)
     gt_tree = cKDTree(gt_points)  # for the error figure, built once
     panels = []
-    for name, result in evaluate_rows(meshes, gt, gt_points, region, ecfg, args).items():
+    surfaces = surface_points(sim_dir)
+    for name, result in evaluate_rows(meshes, gt, gt_points, region, ecfg, args, surfaces).items():
         row = rows[name]
         if "reason" in result:
             row.update(skipped=True, reason=f"evaluation failed: {result['reason']}")
@@ -821,7 +885,10 @@ def main(argv=None) -> int:
                 "(`--reuse`)" for r in ordered if r.get("reused")]
     total_s = time.perf_counter() - t_start
 
+    surface_text = surface_table(ordered)
     print("\n" + text)
+    if surface_text:
+        print("\nper kind of surface (share of the GT points), accuracy cm / recall %:\n" + surface_text)
     print("\n".join(lines))
     for s in skipped:
         print(s)
@@ -849,6 +916,9 @@ def main(argv=None) -> int:
           "integrator takes pinhole depth images only, so each scan would have to be re-projected "
           "into virtual cameras).", "",
           text, "", *lines, *skipped, "",
+          *(["Per kind of surface (its share of the ground-truth points): accuracy (cm) / recall (%). "
+              "A prediction point counts for the kind of surface nearest to it.", "", surface_text, ""]
+            if surface_text else []),
           f"Simulation {sim_s:.1f} s, evaluation {eval_s:.1f} s, total {total_s:.1f} s.", ""]
     result = {"settings": settings, "rows": [_json_safe(r) for r in ordered],
               "comparisons": _json_safe(comps),
