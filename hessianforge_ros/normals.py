@@ -91,9 +91,9 @@ class HitMap:
         the first is kept, and the order is kept (the next ``add`` applies the radius)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         points = points[np.isfinite(points).all(axis=1)]
-        _, first = np.unique(self._key(points), return_index=True)
-        self.points = points[np.sort(first)]
-        self._keys = self._key(self.points)
+        keys = self._key(points)
+        first = np.sort(np.unique(keys, return_index=True)[1])
+        self.points, self._keys = points[first], keys[first]
 
 
 def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: float,

@@ -150,9 +150,10 @@ class Trainer:
         capacity), the sample generator, torch's global generator (new feature rows are drawn
         from it; ``__init__`` seeds it) and the hit map's points. Plain tensors and arrays."""
         with self.lock:
-            rows = list(self.field.octree.counts) + [None] * len(self.optimizer.param_groups[1]["params"])
+            features, decoder = (group["params"] for group in self.optimizer.param_groups)
+            rows = list(self.field.octree.counts) + [None] * len(decoder)  # feature rows in use
             adam = []
-            for p, n in zip(self._parameters(), rows):
+            for p, n in zip(features + decoder, rows):
                 moments = self.optimizer.state.get(p)
                 adam.append({key: value[:n].clone() if key != "step" else value.clone()
                              for key, value in moments.items()} if moments else None)
