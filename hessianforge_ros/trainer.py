@@ -67,6 +67,13 @@ def spread(n: int, k: int, device=None) -> torch.Tensor:
     return torch.linspace(0, n - 1, k, device=device).round().long()
 
 
+def _grown(moment: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``moment``'s rows on top of zeros shaped like ``like`` (a feature matrix that grew)."""
+    grown = torch.zeros_like(like)
+    grown[: moment.shape[0]] = moment
+    return grown
+
+
 class Trainer:
     def __init__(self, cfg: MapperConfig, field_: NeuralSDF | None = None):
         self.cfg = cfg
@@ -135,9 +142,7 @@ class Trainer:
             state = self.optimizer.state.pop(old, None)
             if state:
                 for key in ("exp_avg", "exp_avg_sq"):
-                    grown = torch.zeros_like(new)
-                    grown[: state[key].shape[0]] = state[key]
-                    state[key] = grown
+                    state[key] = _grown(state[key], new)
                 self.optimizer.state[new] = state
 
     def _parameters(self) -> list[torch.nn.Parameter]:
@@ -180,8 +185,7 @@ class Trainer:
                     if value.shape[0] > p.shape[0] or value.shape[1:] != p.shape[1:]:
                         raise ValueError(f"saved {key} of shape {tuple(value.shape)} does not fit a "
                                          f"parameter of shape {tuple(p.shape)}")
-                    moments[key] = torch.zeros_like(p)
-                    moments[key][: value.shape[0]] = value
+                    moments[key] = _grown(value, p)
                 self.optimizer.state[p] = moments
             self.generator.set_state(state["generator"])
             torch.set_rng_state(state["torch_rng"])
