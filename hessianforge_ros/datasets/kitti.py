@@ -11,9 +11,17 @@ A sequence folder holds::
 KITTI publishes the poses of the left camera (camera 0): with ``Tr`` as a 4x4 matrix, the LiDAR pose
 in the world is ``T_world_lidar = inv(Tr) @ P_cam @ Tr``; the world is then the LiDAR frame of the
 first scan. Without ``calib.txt`` the poses are taken as LiDAR poses.
+
+The reader also takes the variants other datasets ship with the same text files: scans as PLY or PCD
+files (:mod:`.point_files`) in ``velodyne/`` (MaiCity: ``velodyne/NNNNN.ply``), ``ply/`` or ``pcd/``
+(the Newer College examples of SHINE-Mapping and PIN-SLAM), per-point times then read from the
+file's time field. Scan files are ordered by name, numbers compared as numbers. Without
+``times.txt``, names that end in ``<seconds>_<nanoseconds>`` (Newer College's
+``cloud_1583836591_182590976.pcd``) give the stamps.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -21,8 +29,30 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..atomic import write_bytes
+from .point_files import SUFFIXES as POINT_FILE_SUFFIXES, PointFileError, read_point_file
 
 DEFAULT_SCAN_PERIOD = 0.1  # s between stamps when times.txt is missing
+SCAN_FOLDERS = ("velodyne", "ply", "pcd")  # where a sequence's scans may be, in this order
+SCAN_SUFFIXES = (".bin", *POINT_FILE_SUFFIXES)
+
+
+def scan_folder(path: str | Path) -> Path | None:
+    """The scan folder of a sequence: the first of ``velodyne/``, ``ply/``, ``pcd/`` present, else None."""
+    return next((Path(path) / name for name in SCAN_FOLDERS if (Path(path) / name).is_dir()), None)
+
+
+def _natural_key(file: Path) -> list:
+    """Sort key of a file name that compares runs of digits as numbers (scan_9 before scan_10)."""
+    return [(0, int(part), "") if part.isdigit() else (1, 0, part)
+            for part in re.split(r"(\d+)", file.name) if part]
+
+
+def _stamps_from_names(files: list[Path]) -> np.ndarray | None:
+    """Stamps (s) from names ending in ``<seconds>_<nanoseconds>`` when every name does, else None."""
+    matches = [re.search(r"(\d+)_(\d{9})$", f.stem) for f in files]
+    if not all(matches):
+        return None
+    return np.array([int(m.group(1)) + int(m.group(2)) * 1e-9 for m in matches])
 
 
 class KittiFormatError(ValueError):
@@ -36,7 +66,8 @@ class Frame:
     points: (N, 3) float32, LiDAR frame (m). intensity: (N,) float32 reflectance.
     times: (N,) float32 per-point time (s) relative to ``stamp``, or None when unknown.
     stamp: scan time (s). pose: (4, 4) float64 T_world_lidar at ``stamp``, or None.
-    index: the scan number (the NNNNNN of its file).
+    index: the scan number: the NNNNNN of its file, or its place in the sequence when the name
+    is not a number.
     """
 
     points: np.ndarray
@@ -108,36 +139,45 @@ def write_poses_kitti(path: str | Path, poses: np.ndarray) -> None:
 
 
 class KittiSequence:
-    """Random access to the scans of one KITTI odometry sequence folder (scans load on demand)."""
+    """Random access to the scans of one KITTI-layout sequence folder (scans load on demand)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        velodyne = self.path / "velodyne"
-        if not velodyne.is_dir():
-            raise KittiFormatError(f"{velodyne}: folder missing (expected velodyne/NNNNNN.bin scans)")
-        self.scan_files = sorted(velodyne.glob("*.bin"))
+        scans = scan_folder(self.path)
+        if scans is None:
+            raise KittiFormatError(f"{self.path / 'velodyne'}: folder missing (expected velodyne/NNNNNN.bin "
+                                   f"scans, or .ply / .pcd scans in one of {', '.join(n + '/' for n in SCAN_FOLDERS)})")
+        self.scan_files = sorted((f for f in scans.iterdir() if f.suffix.lower() in SCAN_SUFFIXES),
+                                 key=_natural_key)
         if not self.scan_files:
-            raise KittiFormatError(f"{velodyne}: no .bin scans")
-        for file in self.scan_files:
-            if not file.stem.isdigit():
-                raise KittiFormatError(f"{file}: scan file names must be numbers (NNNNNN.bin)")
-            size = file.stat().st_size
-            if size % 16:
-                raise KittiFormatError(f"{file}: size {size} B is not a multiple of 16 (float32 x y z reflectance)")
-        self.indices = [int(f.stem) for f in self.scan_files]
+            raise KittiFormatError(f"{scans}: no scans ({', '.join(SCAN_SUFFIXES)} files)")
+        suffixes = {f.suffix.lower() for f in self.scan_files}
+        if len(suffixes) > 1:
+            raise KittiFormatError(f"{scans}: scans of several kinds ({', '.join(sorted(suffixes))}); "
+                                   "keep one kind per folder")
+        self.suffix = suffixes.pop()
+        if self.suffix == ".bin":
+            for file in self.scan_files:
+                size = file.stat().st_size
+                if size % 16:
+                    raise KittiFormatError(f"{file}: size {size} B is not a multiple of 16 "
+                                           "(float32 x y z reflectance)")
+        self.indices = [int(f.stem) if f.stem.isdigit() else k for k, f in enumerate(self.scan_files)]
 
         times_file = self.path / "times.txt"
         if times_file.exists():
             self.stamps = _read_rows(times_file, 1)[:, 0]
             self._check_count(times_file, len(self.stamps), "stamps")
         else:
-            self.stamps = DEFAULT_SCAN_PERIOD * np.arange(len(self.scan_files), dtype=np.float64)
+            self.stamps = _stamps_from_names(self.scan_files)
+            if self.stamps is None:
+                self.stamps = DEFAULT_SCAN_PERIOD * np.arange(len(self.scan_files), dtype=np.float64)
 
         self.poses = self._read_lidar_poses()
 
         times_dir = self.path / "velodyne_times"
         self.time_files = None
-        if times_dir.is_dir():
+        if times_dir.is_dir() and self.suffix == ".bin":
             self.time_files = [times_dir / f.name for f in self.scan_files]
             missing = [f for f in self.time_files if not f.exists()]
             if missing:
@@ -168,6 +208,18 @@ class KittiSequence:
             raise IndexError(f"{self.path}: scan {i} out of range (sequence has {len(self)})")
         i %= len(self)
         file = self.scan_files[i]
+        stamp = float(self.stamps[i])
+        pose = None if self.poses is None else self.poses[i].copy()
+        if self.suffix != ".bin":
+            try:
+                cloud = read_point_file(file, stamp)
+            except PointFileError as exc:
+                raise KittiFormatError(str(exc)) from None
+            intensity = (np.zeros(len(cloud.xyz), np.float32) if cloud.intensity is None
+                         else cloud.intensity)
+            times = None if cloud.times is None else cloud.times.astype(np.float32)
+            return Frame(points=cloud.xyz, intensity=intensity, times=times, stamp=stamp, pose=pose,
+                         index=self.indices[i])
         raw = np.fromfile(file, dtype=np.float32).reshape(-1, 4)
         times = None
         if self.time_files is not None:
@@ -180,8 +232,8 @@ class KittiSequence:
             points=np.ascontiguousarray(raw[:, :3]),
             intensity=np.ascontiguousarray(raw[:, 3]),
             times=times,
-            stamp=float(self.stamps[i]),
-            pose=None if self.poses is None else self.poses[i].copy(),
+            stamp=stamp,
+            pose=pose,
             index=self.indices[i],
         )
 

@@ -26,7 +26,8 @@ def _parser() -> argparse.ArgumentParser:
         "kitti", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         help="KITTI odometry sequence folder -> bag of PointCloud2 (+ ground-truth Odometry)",
         description="Write a KITTI odometry sequence folder (velodyne/, times.txt, optional "
-                    "velodyne_times/, poses.txt, calib.txt) as a bag: one sensor_msgs/PointCloud2 "
+                    "velodyne_times/, poses.txt, calib.txt; .ply / .pcd scans in velodyne/, ply/ or "
+                    "pcd/ also do) as a bag: one sensor_msgs/PointCloud2 "
                     "per scan (x y z intensity [time], float32) stamped with the times.txt value "
                     "in seconds (no epoch added), and, when poses.txt exists, the ground-truth "
                     "LiDAR poses as nav_msgs/Odometry at the same stamps.")

@@ -1,5 +1,8 @@
 """``map``: offline reconstruction of a KITTI-layout folder or a rosbag2 with the node's engine.
 
+The folder's scans may be KITTI ``.bin`` files or ``.ply`` / ``.pcd`` point files (MaiCity, Newer
+College): see :mod:`hessianforge_ros.datasets.kitti`.
+
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
 DIR/run.json (timings, peak memory, settings, and per scan the maximum of each loss term and of the
 gradient norm over its steps, then the same over the final steps: a diverging run shows there).
@@ -23,6 +26,7 @@ from tqdm import tqdm
 
 from .. import atomic
 from ..config import ConfigError, describe, load_config, to_flat
+from ..datasets.kitti import KittiSequence, scan_folder
 from ..datasets.lidar import pose_at
 
 
@@ -35,7 +39,6 @@ class Scan:
 
 
 def kitti_scans(path: Path, start: int, count: int | None) -> tuple[int, Iterator[Scan]]:
-    from ..datasets.kitti import KittiSequence
     seq = KittiSequence(path)
     stop = len(seq) if count is None else min(len(seq), start + count)
 
@@ -72,10 +75,13 @@ def parse_args(argv):
     p = argparse.ArgumentParser(
         prog="map", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Reconstruct a mesh offline from a KITTI-layout folder (velodyne/*.bin, times.txt, "
-                    "poses.txt, calib.txt) or a rosbag2 of PointCloud2, with the same engine as the node.",
+                    "poses.txt, calib.txt; or .ply / .pcd scans in velodyne/, ply/ or pcd/, as MaiCity "
+                    "and Newer College ship them) or a rosbag2 of PointCloud2, with the same engine as "
+                    "the node.",
         epilog="Outputs: DIR/mesh.ply, DIR/poses.txt (KITTI rows, LiDAR -> world), DIR/run.json.\n"
                "Parameters (set them in the --params YAML, ROS 2 parameter-file format):\n" + describe())
-    p.add_argument("sequence", type=Path, help="KITTI sequence folder or rosbag2 (folder or .mcap/.db3)")
+    p.add_argument("sequence", type=Path,
+                   help="KITTI-layout sequence folder or rosbag2 (folder or .mcap/.db3)")
     p.add_argument("--params", type=Path, help="params YAML (e.g. params/kitti.yaml); defaults otherwise")
     p.add_argument("--poses", choices=["gt", "odometry"], default="odometry",
                    help="ground-truth poses from the input, or KISS-ICP odometry (default)")
@@ -118,7 +124,7 @@ def main(argv=None) -> int:
         print(f"map: {args.sequence}: no such file or folder", file=sys.stderr)
         return 2
     from ..mapper import Mapper  # heavy imports (torch) after argument checks
-    is_kitti = (args.sequence / "velodyne").is_dir()
+    is_kitti = scan_folder(args.sequence) is not None
     try:
         total, scans = (kitti_scans(args.sequence, args.start, args.frames) if is_kitti else
                         bag_scans(args.sequence, args.topic, args.gt_topic, args.start, args.frames))
