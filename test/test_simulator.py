@@ -162,6 +162,26 @@ def test_simulate_writes_a_kitti_sequence(tmp_path):
     assert np.all(np.abs(world[:, 2]) < 30.0)
 
 
+
+def test_simulate_takes_the_sensor_model_from_its_options(tmp_path):
+    """Field of view, rate, range limits and dropout set on the command line reach the scans."""
+    common = ["--frames", "2", "--beams", "16", "--columns", "256", "--fov-up", "15", "--fov-down", "-15",
+              "--rate", "20", "--min-range", "2", "--max-range", "30", "--distortion"]
+    assert simulate.main(common + ["--out", str(tmp_path / "full")]) == 0
+    assert simulate.main(common + ["--dropout", "0.3", "--out", str(tmp_path / "lossy")]) == 0
+    seq = KittiSequence(tmp_path / "full")
+    np.testing.assert_allclose(seq.stamps, [0.0, 0.05])
+    points, times = seq[1].points.astype(np.float64), seq[1].times
+    ranges = np.linalg.norm(points, axis=1)
+    elevation = np.degrees(np.arcsin(points[:, 2] / ranges))
+    assert -15.5 < elevation.min() < -14.0 and 14.0 < elevation.max() < 15.5  # beams span +-15 deg
+    assert 2.0 - 0.1 < ranges.min() and ranges.max() < 30.0 + 0.1  # 2 cm noise around the limits
+    assert 0.045 < times.max() < 0.05  # one revolution at 20 Hz
+    kept = len(KittiSequence(tmp_path / "lossy")[1].points) / len(points)
+    assert 0.65 < kept < 0.75
+    scene = json.loads((tmp_path / "lossy" / "scene.json").read_text())
+    assert scene["lidar"]["rate"] == 20.0 and scene["lidar"]["dropout"] == 0.3
+
 @pytest.mark.parametrize("distortion", [True, False])
 def test_simulated_point_times_say_whether_the_sensor_moved_in_the_sweep(tmp_path, distortion):
     """Firing times only with --distortion: a sweep taken from one pose has all its points at the

@@ -100,12 +100,22 @@ def _parser() -> argparse.ArgumentParser:
                         help="output folder (created; an earlier sequence there is replaced)")
     parser.add_argument("--frames", type=int, default=50, help="number of scans")
     parser.add_argument("--seed", type=int, default=0, help="seed of the street layout and of the sensor noise")
-    parser.add_argument("--noise", type=float, default=0.02, help="std of the range noise along each ray (m)")
-    parser.add_argument("--beams", type=int, default=64, help="vertical beams (+2.0 to -24.8 deg)")
-    parser.add_argument("--columns", type=int, default=2048, help="firings per revolution")
+    sensor = LidarConfig()  # the defaults: a Velodyne HDL-64E at 10 Hz
+    parser.add_argument("--noise", type=float, default=sensor.range_noise,
+                        help="std of the range noise along each ray (m)")
+    parser.add_argument("--beams", type=int, default=sensor.beams,
+                        help="vertical beams, evenly spaced from --fov-up to --fov-down")
+    parser.add_argument("--fov-up", type=float, default=sensor.fov_up, help="elevation of the top beam (deg)")
+    parser.add_argument("--fov-down", type=float, default=sensor.fov_down,
+                        help="elevation of the bottom beam (deg)")
+    parser.add_argument("--columns", type=int, default=sensor.columns, help="firings per revolution")
+    parser.add_argument("--rate", type=float, default=sensor.rate,
+                        help="revolutions (scans) per second (Hz)")
     parser.add_argument("--speed", type=float, default=8.0, help="driving speed (m/s)")
-    parser.add_argument("--dropout", type=float, default=0.0, help="probability that a return is lost")
-    parser.add_argument("--max-range", type=float, default=80.0, help="maximum range (m)")
+    parser.add_argument("--dropout", type=float, default=sensor.dropout,
+                        help="probability that a return is lost")
+    parser.add_argument("--min-range", type=float, default=sensor.min_range, help="minimum range (m)")
+    parser.add_argument("--max-range", type=float, default=sensor.max_range, help="maximum range (m)")
     parser.add_argument("--distortion", action="store_true",
                         help="move the sensor during each sweep (points in the sensor frame at their capture time)")
     parser.add_argument("--bag", action="store_true",
@@ -120,8 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 1 or args.speed < 0:
         parser.error(f"--frames must be >= 1 and --speed >= 0, got {args.frames} and {args.speed}")
     try:
-        lidar_cfg = LidarConfig(beams=args.beams, columns=args.columns, range_noise=args.noise,
-                                dropout=args.dropout, max_range=args.max_range)
+        lidar_cfg = LidarConfig(beams=args.beams, fov_up=args.fov_up, fov_down=args.fov_down,
+                                columns=args.columns, rate=args.rate, range_noise=args.noise,
+                                dropout=args.dropout, min_range=args.min_range, max_range=args.max_range)
     except ValueError as error:
         parser.error(str(error))
     trajectory = Trajectory(speed=args.speed)
