@@ -843,10 +843,9 @@ def main(argv=None) -> int:
         print("no mesh to evaluate", file=sys.stderr)
         return 1
 
-    # common region over the predictions (about 4 samples per 0.25 m voxel face)
+    # common region over the predictions
     t0 = time.perf_counter()
-    samples = {n: metrics.sample_mesh(m, int(min(max(300_000, 64 * m.area), 5_000_000)), seed=0)
-               for n, m in meshes.items()}
+    samples = {n: metrics.coverage_samples(m) for n, m in meshes.items()}
     region = metrics.common_region(list(samples.values()))
     print(f"\ncommon region: {len(region.codes)} voxels of {region.voxel} m "
           f"(~{len(region.codes) * region.voxel**2:.0f} m^2 of surface)")

@@ -23,7 +23,8 @@ large scenes: the crop keeps the sampled points inside the box (rather than whol
 the padding applies to all three axes (rather than only to z).
 
 Comparing several methods on one region: :func:`common_region` keeps the coarse voxels that every
-prediction occupies, and passing it as ``region`` crops the GT and each prediction to it.
+prediction occupies (sampled by :func:`coverage_samples`), and passing it as ``region`` crops the GT
+and each prediction to it.
 
 Smoothness: :func:`mean_abs_curvature` averages the absolute discrete mean curvature of the
 predicted mesh over the vertices selected by :func:`flat_region_mask`, i.e. where the GT is planar.
@@ -45,6 +46,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .atomic import atomic_path
+from .datasets.point_files import PointFileError, read_point_file
 
 Reference = trimesh.Trimesh | np.ndarray
 """A ground truth: a triangle mesh, or an ``(N, 3)`` point cloud in metres."""
@@ -168,11 +170,17 @@ def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
 
 
 def load_reference(path: str | os.PathLike) -> Reference:
-    """Read a ground truth: a triangle mesh, or a point cloud returned as ``(N, 3)`` float64.
+    """Read a ground truth: a triangle mesh, or a point cloud (``.ply``, ``.pcd``, ...) returned as
+    ``(N, 3)`` float64.
 
     Raises:
         EvalInputError: the file is missing, unreadable, or holds no points or faces.
     """
+    if Path(path).suffix.lower() == ".pcd" and Path(path).is_file():
+        try:
+            return read_point_file(path).xyz.astype(np.float64)
+        except PointFileError as exc:
+            raise EvalInputError(str(exc)) from None
     geometry = _load(path)
     if isinstance(geometry, trimesh.PointCloud):
         points = np.asarray(geometry.vertices, dtype=np.float64)
@@ -351,6 +359,15 @@ def _voxels_near(points: np.ndarray, voxel: float, margin: float) -> tuple[np.nd
         index.append(near)
         keys.append(own[near] + offset)
     return np.concatenate(index), np.concatenate(keys)
+
+
+def coverage_samples(mesh: trimesh.Trimesh, seed: int = 0) -> np.ndarray:
+    """Points sampled on ``mesh`` to find what it covers (:func:`common_region`'s input).
+
+    About 64 points per m² (four per face of a 0.25 m region voxel), at least 300 000 and at most
+    5 000 000; ``(N, 3)`` float64 (m), seeded.
+    """
+    return sample_mesh(mesh, int(min(max(300_000, 64 * mesh.area), 5_000_000)), seed=seed)
 
 
 def common_region(point_sets: Sequence[np.ndarray], voxel: float = 0.25,

@@ -81,6 +81,20 @@ def test_defaults_without_optional_files(tmp_path):
     np.testing.assert_allclose(seq.poses, camera_like, atol=1e-12)  # no calib: poses are LiDAR poses
 
 
+
+def test_the_kitti_download_layout_finds_its_poses_beside_the_sequences(tmp_path):
+    """dataset/sequences/07/ with dataset/poses/07.txt, as KITTI's archives unpack."""
+    rng = np.random.default_rng(8)
+    sequence = tmp_path / "dataset" / "sequences" / "07"
+    frames = _frames(rng, count=2)
+    write_kitti_sequence(sequence, frames)
+    (tmp_path / "dataset" / "poses").mkdir()
+    (sequence / "poses.txt").rename(tmp_path / "dataset" / "poses" / "07.txt")
+    seq = KittiSequence(sequence)
+    np.testing.assert_allclose(seq.poses, np.stack([f.pose for f in frames]), atol=1e-6)
+    (tmp_path / "dataset" / "poses" / "07.txt").rename(tmp_path / "dataset" / "poses" / "08.txt")
+    assert KittiSequence(sequence).poses is None
+
 def test_pose_file_round_trip(tmp_path):
     poses = np.stack([_pose(np.random.default_rng(s)) for s in range(5)])
     write_poses_kitti(tmp_path / "poses.txt", poses)

@@ -321,3 +321,52 @@ def test_cli_help_lists_defaults(capsys):
         evaluate.main(["--help"])
     assert exit_info.value.code == 0
     assert "default: 0.1" in capsys.readouterr().out
+
+
+def test_cli_common_with_scores_every_method_on_the_surface_all_of_them_cover(tmp_path, capsys):
+    """A full and a partial reconstruction of a 2 m square: alone, the partial one misses a third
+    of the recall; compared on their common region (each run naming the other), both are complete, and
+    both runs use the same region."""
+    gt, full, half = tmp_path / "gt.ply", tmp_path / "full.ply", tmp_path / "half.ply"
+    gt.write_bytes(trimesh.exchange.ply.export_ply(square()))
+    full.write_bytes(trimesh.exchange.ply.export_ply(square(z=0.01)))
+    # The half ends 0.2 m into a 0.25 m region voxel: the region's border then lies within the
+    # F-score threshold of its edge (see metrics.common_region for the border rule).
+    half.write_bytes(trimesh.exchange.ply.export_ply(square(z=-0.01, x_range=(-1.0, 0.2))))
+    settings = ["--samples", "40000", "--gt-samples", "40000"]
+
+    def run(*argv):
+        assert evaluate.main([*argv, *settings]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    alone = run(str(half), str(gt))
+    assert 60.0 < alone["recall"] < 70.0 and "common_region_voxels" not in alone
+    half_run = run(str(half), str(gt), "--common-with", str(full))
+    full_run = run(str(full), str(gt), "--common-with", str(half))
+    assert half_run["common_region_voxels"] == full_run["common_region_voxels"] > 0
+    assert half_run["common_with"] == [str(full)]
+    for record in (half_run, full_run):
+        assert record["recall"] > 98.0 and record["accuracy_cm"] == pytest.approx(1.0, abs=0.25)
+
+
+def test_cli_truncations_and_a_pcd_ground_truth(tmp_path, capsys):
+    """The truncations reach the metrics; a ground-truth point cloud may be a PCD file."""
+    pred = tmp_path / "pred.ply"
+    pred.write_bytes(trimesh.exchange.ply.export_ply(square(z=0.2)))
+    points = metrics.sample_mesh(square(), 40_000, seed=1).astype(np.float32)
+    header = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+              f"WIDTH {len(points)}\nHEIGHT 1\nPOINTS {len(points)}\nDATA binary\n").encode()
+    gt = tmp_path / "gt.pcd"
+    gt.write_bytes(header + points.tobytes())
+    assert evaluate.main([str(pred), str(gt), "--samples", "40000", "--no-crop"]) == 0
+    wide = json.loads(capsys.readouterr().out)
+    assert wide["accuracy_cm"] == pytest.approx(20.0, abs=0.2)
+    assert evaluate.main([str(pred), str(gt), "--samples", "40000", "--no-crop", "--truncation-acc",
+                          "0.1", "--truncation-com", "0.15"]) == 0
+    tight = json.loads(capsys.readouterr().out)
+    assert tight["accuracy_cm"] is None and tight["precision"] == 0.0  # every point 0.2 m off
+    assert tight["completeness_cm"] == pytest.approx(15.0, abs=0.1)
+    assert tight["settings"]["truncation_acc"] == 0.1
+    gt.write_bytes(b"VERSION 0.7\nFIELDS x y z\n")
+    assert evaluate.main([str(pred), str(gt)]) == 2
+    assert str(gt) in capsys.readouterr().err

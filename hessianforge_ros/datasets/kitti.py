@@ -5,7 +5,8 @@ A sequence folder holds::
     velodyne/NNNNNN.bin        float32 x y z reflectance per point, LiDAR frame (m)
     velodyne_times/NNNNNN.bin  optional, float32 per-point time (s) relative to the scan stamp
     times.txt                  optional, one scan stamp (s) per line; without it scans are 0.1 s apart
-    poses.txt                  optional, one 3x4 row-major pose per line
+    poses.txt                  optional, one 3x4 row-major pose per line; without it, the
+                               KITTI download's ``dataset/poses/NN.txt`` for ``dataset/sequences/NN``
     calib.txt                  optional, ``Tr:`` followed by 12 floats, the velodyne -> camera 0 transform
 
 KITTI publishes the poses of the left camera (camera 0): with ``Tr`` as a 4x4 matrix, the LiDAR pose
@@ -188,8 +189,10 @@ class KittiSequence:
             raise KittiFormatError(f"{file}: {count} {what} for {len(self.scan_files)} scans in velodyne/")
 
     def _read_lidar_poses(self) -> np.ndarray | None:
-        """(M, 4, 4) T_world_lidar from poses.txt (and calib.txt), or None without poses.txt."""
+        """(M, 4, 4) T_world_lidar from poses.txt or ../../poses/NN.txt (and calib.txt), or None."""
         poses_file = self.path / "poses.txt"
+        if not poses_file.exists():
+            poses_file = self.path.resolve().parent.parent / "poses" / f"{self.path.resolve().name}.txt"
         if not poses_file.exists():
             return None
         poses = read_poses_kitti(poses_file)
