@@ -370,7 +370,8 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[int, dic
         raise RuntimeError(f"map exited with code {rc}")
     run = json.loads((row_dir / "run.json").read_text())
     return int(run["mesh"]["faces"]), {"map_args": argv[1:], "timing": run.get("timing"), "steps": run.get("steps"),
-                  "octree_mb": run.get("octree_mb"), "training": training_health(run)}
+                  "octree_mb": run.get("octree_mb"), "peak_gpu_mb": run.get("peak_gpu_mb"),
+                  "training": training_health(run)}
 
 
 def training_health(run: dict) -> dict:
@@ -879,6 +880,9 @@ def main(argv=None) -> int:
             lines.append(f"- row {r['index']} ({r['label']}) training, from scan {health['from_scan']}: "
                          f"largest per-scan BCE {health['bce_max']:.3f} (scan {health['bce_max_scan']}), "
                          f"largest gradient norm before clipping {_fmt(health['grad_norm_max'], 3)}")
+    lines += [f"- row {r['index']} ({r['label']}): peak GPU memory {r['info']['peak_gpu_mb']:.0f} MB "
+              "(the table's column is resident memory)"
+              for r in ordered if (r.get("info") or {}).get("peak_gpu_mb") is not None]
     skipped = [f"- row {r['index']} ({r['label']}) skipped: {r['reason']}" for r in ordered if r.get("skipped")]
     skipped += [f"- row {r['index']} ({r['label']}): mesh, time and memory reused from an earlier run "
                 "(`--reuse`)" for r in ordered if r.get("reused")]

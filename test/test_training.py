@@ -311,6 +311,34 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     assert len((out / "poses.txt").read_text().splitlines()) == 3 and (out / "mesh.ply").stat().st_size > 0
 
 
+
+def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp_path):
+    """``map BAG --poses odometry``: KISS-ICP poses the scans, anchored at the first scan to the
+    bag's ground truth, so mesh and poses land in the dataset's frame. The scans start at full
+    speed (scan 15 of the drive): KISS-ICP's first match, from a standing start of its velocity
+    model, falls 0.2 m short of the 0.8 m step in this street, and later ones catch up."""
+    import json
+    from hessianforge_ros.datasets.kitti import KittiSequence, read_poses_kitti
+    from hessianforge_ros.tools import map as map_tool, simulate
+    sim = tmp_path / "sim"
+    assert simulate.main(["--frames", "20", "--beams", "32", "--columns", "512", "--out", str(sim),
+                          "--bag"]) == 0
+    out = tmp_path / "map"
+    argv = [str(sim / "bag"), "--start", "15", "--poses", "odometry", "--out", str(out), "--steps", "2",
+            "--final-steps", "0", "--no-refine", "--set", "decoder.hidden_dim=16", "--set", "decoder.latent_dim=4",
+            "--set", "sampling.rays_per_scan=2000", "--set", "trainer.batch_size=512",
+            "--set", "loss.hessian_samples=16"]
+    assert map_tool.main(argv) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["scans"] == 5 and run["poses"] == "odometry" and "peak_gpu_mb" in run
+    estimated, truth = read_poses_kitti(out / "poses.txt"), KittiSequence(sim).poses[15:]
+    np.testing.assert_allclose(estimated[0], truth[0], atol=1e-6)  # the anchor
+    gaps = np.linalg.norm(estimated[:, :3, 3] - truth[:, :3, 3], axis=1)
+    travelled = np.linalg.norm(truth[-1, :3, 3] - truth[0, :3, 3])
+    print(f"odometry through the bag: {travelled:.2f} m travelled, position gaps {np.round(gaps, 3)} m")
+    assert travelled > 3.0 and gaps.max() < 0.35 and np.all(np.diff(estimated[:, 0, 3]) > 0.5)
+
+
 def test_final_steps_decay_the_learning_rate_over_replayed_batches_and_restore_it():
     tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 2,
                                  "trainer.final_lr_factor": 0.1}))

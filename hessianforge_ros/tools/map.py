@@ -4,7 +4,7 @@ The folder's scans may be KITTI ``.bin`` files or ``.ply`` / ``.pcd`` point file
 College): see :mod:`hessianforge_ros.datasets.kitti`.
 
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
-DIR/run.json (timings, peak memory, settings, and per scan the maximum of each loss term and of the
+DIR/run.json (timings, peak memory: resident, and the GPU's when torch uses CUDA; settings, and per scan the maximum of each loss term and of the
 gradient norm over its steps, then the same over the final steps: a diverging run shows there).
 With ``--poses odometry`` the scans are posed by KISS-ICP as in the node; when the input also has
 ground-truth poses, the odometry frame (the first scan's pose) is anchored to the ground truth
@@ -111,6 +111,11 @@ def _overrides(items):
     return out
 
 
+def _peak_gpu_mb() -> float | None:
+    """Peak GPU memory torch allocated in this process (MB), or None on a machine without CUDA."""
+    import torch
+    return torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else None
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -180,6 +185,7 @@ def main(argv=None) -> int:
         "timing": timing, "steps": mapper.trainer.stats.steps,
         "steps_per_second": mapper.trainer.stats.steps_per_second(),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_gpu_mb": _peak_gpu_mb(),
         "octree_mb": mapper.trainer.field.octree.memory_bytes() / 2**20,
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
         "scan_loss_max": scan_max,
