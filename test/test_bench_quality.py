@@ -1,0 +1,76 @@
+"""The quality benchmark's own parts: the ray-based TSDF baseline and the target verdicts."""
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_SPEC = importlib.util.spec_from_file_location(
+    "bench_quality", Path(__file__).resolve().parents[1] / "bench" / "bench_quality.py")
+bench_quality = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(bench_quality)
+
+
+def _rays(origin, hits, noise, seed=0):
+    """Hits moved along their rays by Gaussian range noise (m)."""
+    delta = hits - origin
+    dirs = delta / np.linalg.norm(delta, axis=1, keepdims=True)
+    return hits + dirs * np.random.default_rng(seed).normal(0.0, noise, (len(hits), 1))
+
+
+def test_tsdf_fuses_a_plane_seen_from_above_at_its_height():
+    """A sensor 1.73 m above the ground, rays on a 6 m square: the fused surface lies on z = 0 to
+    well under the 2 cm noise (averaged over scans), with its sign convention right."""
+    tsdf = bench_quality.RayTSDF(voxel=0.05, truncation=0.15, min_range=0.5, max_range=20.0)
+    rng = np.random.default_rng(1)
+    for k in range(6):
+        origin = np.array([0.3 * k, 0.0, 1.73])
+        hits = np.column_stack([rng.uniform(-3, 3, 15_000), rng.uniform(-3, 3, 15_000), np.zeros(15_000)])
+        tsdf.integrate(_rays(origin, hits, 0.02, seed=k), origin)
+    mesh = tsdf.mesh(block=16)
+    inner = np.all(np.abs(mesh.vertices[:, :2]) < 2.5, axis=1)
+    assert inner.sum() > 1000 and mesh.area > 20.0
+    heights = mesh.vertices[inner, 2]
+    assert abs(np.median(heights)) < 0.003 and np.percentile(np.abs(heights), 95) < 0.012
+
+
+def test_tsdf_of_a_sphere_seen_from_inside_has_its_radius():
+    tsdf = bench_quality.RayTSDF(voxel=0.05, truncation=0.15, min_range=0.5, max_range=20.0)
+    rng = np.random.default_rng(2)
+    dirs = rng.normal(size=(60_000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    tsdf.integrate(2.0 * dirs, np.zeros(3))
+    radii = np.linalg.norm(tsdf.mesh(block=16).vertices, axis=1)
+    assert len(radii) > 1000 and np.abs(radii - 2.0).max() < 0.003
+
+
+def _row(c_l1, f, smooth=0.5):
+    return {"chamfer_l1_m": c_l1, "f_score": f, "smoothness": smooth}
+
+
+def test_every_target_gets_a_verdict_the_unmet_ones_included():
+    rows = {"plain": _row(0.030, 90.0), "vcycle": _row(0.028, 91.0), "hessian": _row(0.029, 91.0),
+            "refine": _row(0.027, 93.0, smooth=0.2), "tsdf": _row(0.03, 92.0, smooth=4.0),
+            "poisson": _row(0.02, 94.0, smooth=0.8)}
+    verdicts = [(c["what"].split(":")[0], c["met"], c["verdict"])
+                for c in bench_quality.comparisons(rows)]
+    assert verdicts == [
+        ("V-cycle decoder vs plain MLP", True, "improved"),
+        ("+ Hessian loss vs V-cycle decoder", False, "did NOT improve"),
+        ("+ refinement vs + Hessian loss", True, "improved"),
+        ("full method vs TSDF", True, "met"),
+        ("full method vs the best baseline (screened Poisson (Open3D))", False, "aim NOT met"),
+        ("full method vs the smoothest baseline (screened Poisson (Open3D))", True, "smoother: met"),
+    ]
+    rows["refine"] = _row(0.027, 96.5, smooth=0.9)
+    by_what = {c["what"].split(":")[0]: c["met"] for c in bench_quality.comparisons(rows)}
+    assert by_what["full method vs the best baseline (screened Poisson (Open3D))"]  # 96.5 >= 94 + 2
+    assert not by_what["full method vs the smoothest baseline (screened Poisson (Open3D))"]
+
+
+@pytest.mark.parametrize("missing", ["tsdf", "refine"])
+def test_targets_need_the_rows_they_compare(missing):
+    rows = {n: _row(0.03, 90.0) for n in bench_quality.ORDER if n != missing}
+    whats = [c["what"] for c in bench_quality.comparisons(rows)]
+    assert not any("TSDF" in w for w in whats)
+    assert any("best baseline" in w for w in whats) == (missing != "refine")
