@@ -14,7 +14,7 @@ in the world is ``T_world_lidar = inv(Tr) @ P_cam @ Tr``; the world is then the 
 first scan. Without ``calib.txt`` the poses are taken as LiDAR poses.
 
 The reader also takes the variants other datasets ship with the same text files: scans as PLY or PCD
-files (:mod:`.point_files`) in ``velodyne/`` (MaiCity: ``velodyne/NNNNN.ply``), ``ply/`` or ``pcd/``
+files (:mod:`.point_files`) in ``velodyne/`` (MaiCity: ``velodyne/*.ply``), ``ply/`` or ``pcd/``
 (the Newer College examples of SHINE-Mapping and PIN-SLAM), per-point times then read from the
 file's time field. Scan files are ordered by name, numbers compared as numbers. Without
 ``times.txt``, names that end in ``<seconds>_<nanoseconds>`` (Newer College's
@@ -144,10 +144,11 @@ class KittiSequence:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        scans = scan_folder(self.path)
+        scans = self.scan_dir = scan_folder(self.path)
         if scans is None:
+            folders = ", ".join(f"{name}/" for name in SCAN_FOLDERS)
             raise KittiFormatError(f"{self.path / 'velodyne'}: folder missing (expected velodyne/NNNNNN.bin "
-                                   f"scans, or .ply / .pcd scans in one of {', '.join(n + '/' for n in SCAN_FOLDERS)})")
+                                   f"scans, or .ply / .pcd scans in one of {folders})")
         self.scan_files = sorted((f for f in scans.iterdir() if f.suffix.lower() in SCAN_SUFFIXES),
                                  key=_natural_key)
         if not self.scan_files:
@@ -186,7 +187,8 @@ class KittiSequence:
 
     def _check_count(self, file: Path, count: int, what: str) -> None:
         if count != len(self.scan_files):
-            raise KittiFormatError(f"{file}: {count} {what} for {len(self.scan_files)} scans in velodyne/")
+            raise KittiFormatError(f"{file}: {count} {what} for {len(self.scan_files)} scans in "
+                                   f"{self.scan_dir.name}/")
 
     def _read_lidar_poses(self) -> np.ndarray | None:
         """(M, 4, 4) T_world_lidar from poses.txt or ../../poses/NN.txt (and calib.txt), or None."""

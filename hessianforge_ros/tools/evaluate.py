@@ -8,6 +8,7 @@ Several methods on one region: ``--common-with`` the other methods' meshes keeps
 the scene that every one of them (the prediction included) covers, with
 :func:`hessianforge_ros.metrics.common_region`. The region depends only on the set of meshes, so
 running the command once per method with the same set scores them all on the same surface.
+
 Exit codes: 0 success, 2 bad arguments or unusable input (the message names the file).
 """
 from __future__ import annotations

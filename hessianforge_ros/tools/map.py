@@ -4,8 +4,9 @@ The folder's scans may be KITTI ``.bin`` files or ``.ply`` / ``.pcd`` point file
 College): see :mod:`hessianforge_ros.datasets.kitti`.
 
 Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
-DIR/run.json (timings, peak memory: resident, and the GPU's when torch uses CUDA; settings, and per scan the maximum of each loss term and of the
-gradient norm over its steps, then the same over the final steps: a diverging run shows there).
+DIR/run.json (timings; peak memory, resident and, when torch uses CUDA, the GPU's; settings; and per
+scan the maximum of each loss term and of the gradient norm over its steps, then the same over the
+final steps: a diverging run shows there).
 With ``--poses odometry`` the scans are posed by KISS-ICP as in the node; when the input also has
 ground-truth poses, the odometry frame (the first scan's pose) is anchored to the ground truth
 interpolated at that pose's time, so mesh and poses land in the dataset's world frame (for evaluation).
@@ -115,6 +116,7 @@ def _peak_gpu_mb() -> float | None:
     """Peak GPU memory torch allocated in this process (MB), or None on a machine without CUDA."""
     import torch
     return torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else None
+
 
 def main(argv=None) -> int:
     args = parse_args(argv)
