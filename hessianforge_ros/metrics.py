@@ -178,7 +178,7 @@ def load_reference(path: str | os.PathLike) -> Reference:
     """
     if Path(path).suffix.lower() == ".pcd" and Path(path).is_file():
         try:
-            return read_point_file(path).xyz.astype(np.float64)
+            return read_point_file(path, points_only=True).xyz.astype(np.float64)
         except PointFileError as exc:
             raise EvalInputError(str(exc)) from None
     geometry = _load(path)
@@ -361,13 +361,14 @@ def _voxels_near(points: np.ndarray, voxel: float, margin: float) -> tuple[np.nd
     return np.concatenate(index), np.concatenate(keys)
 
 
-def coverage_samples(mesh: trimesh.Trimesh, seed: int = 0) -> np.ndarray:
+def coverage_samples(mesh: trimesh.Trimesh, voxel: float = 0.25, seed: int = 0) -> np.ndarray:
     """Points sampled on ``mesh`` to find what it covers (:func:`common_region`'s input).
 
-    About 64 points per m² (four per face of a 0.25 m region voxel), at least 300 000 and at most
-    5 000 000; ``(N, 3)`` float64 (m), seeded.
+    About four points per voxel face of the region's ``voxel`` (m), i.e. 64 per m² at 0.25 m, at
+    least 300 000 and at most 5 000 000; ``(N, 3)`` float64 (m), seeded.
     """
-    return sample_mesh(mesh, int(min(max(300_000, 64 * mesh.area), 5_000_000)), seed=seed)
+    count = min(max(300_000, 4.0 * mesh.area / voxel**2), 5_000_000)
+    return sample_mesh(mesh, int(count), seed=seed)
 
 
 def common_region(point_sets: Sequence[np.ndarray], voxel: float = 0.25,

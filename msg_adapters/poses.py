@@ -70,18 +70,24 @@ def time_to_seconds(stamp) -> float:
     return float(stamp.sec) + float(stamp.nanosec) * 1e-9
 
 
-def seconds_to_time(seconds: float):
-    """Seconds (float, may be negative) -> rclpy ``builtin_interfaces.msg.Time``.
+def split_seconds(seconds: float) -> tuple[int, int]:
+    """Seconds (float, may be negative) -> ``(sec, nanosec)`` of a ROS time, without ROS.
 
     Rounds to the nearest nanosecond; ``nanosec`` is always in 0..999999999.
     """
-    from builtin_interfaces.msg import Time
-
     sec = math.floor(seconds)
     nanosec = round((seconds - sec) * 1e9)
     if nanosec >= 1_000_000_000:
         sec, nanosec = sec + 1, nanosec - 1_000_000_000
-    return Time(sec=int(sec), nanosec=int(nanosec))
+    return int(sec), int(nanosec)
+
+
+def seconds_to_time(seconds: float):
+    """Seconds (float, may be negative) -> rclpy ``builtin_interfaces.msg.Time`` (:func:`split_seconds`)."""
+    from builtin_interfaces.msg import Time
+
+    sec, nanosec = split_seconds(seconds)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def pose_to_matrix(msg) -> np.ndarray:

@@ -92,6 +92,19 @@ def test_the_kitti_download_layout_finds_its_poses_beside_the_sequences(tmp_path
     (sequence / "poses.txt").rename(tmp_path / "dataset" / "poses" / "07.txt")
     seq = KittiSequence(sequence)
     np.testing.assert_allclose(seq.poses, np.stack([f.pose for f in frames]), atol=1e-6)
+    link = tmp_path / "elsewhere"  # a link to the sequence finds nothing beside the link
+    link.symlink_to(sequence)
+    assert KittiSequence(link).poses is None
+    linked = tmp_path / "mirror" / "dataset" / "sequences"  # a linked sequence in a layout of links
+    linked.mkdir(parents=True)
+    (linked / "07").symlink_to(sequence)
+    (tmp_path / "mirror" / "dataset" / "poses").symlink_to(tmp_path / "dataset" / "poses")
+    assert KittiSequence(linked / "07").poses is not None
+    runs = tmp_path / "runs" / "x" / "07"  # not under sequences/: ../../poses/07.txt is not its own
+    write_kitti_sequence(runs, _frames(rng, count=2, with_pose=False))
+    (tmp_path / "runs" / "poses").mkdir()
+    (tmp_path / "runs" / "poses" / "07.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * 2)
+    assert KittiSequence(runs).poses is None
     (tmp_path / "dataset" / "poses" / "07.txt").rename(tmp_path / "dataset" / "poses" / "08.txt")
     assert KittiSequence(sequence).poses is None
 

@@ -166,6 +166,19 @@ def test_lzf_follows_the_liblzf_format():
             lzf_decompress(corrupt, size)
 
 
+# x, y, z columns (float32) of 24 points (i % 4, i // 4 % 3, 1.5), compressed by liblzf (the
+# body of a binary_compressed PCD written by Open3D): an encoder other than the test's own.
+LIBLZF_STREAM = bytes.fromhex(
+    "010000400001803f20050040200220034000e0470fe00300405be003034077e00403e00600e0032b400be004"
+    "2b20af00c020bbe04f0301c03f")
+
+
+def test_lzf_decodes_a_stream_liblzf_wrote():
+    points = np.array([[i % 4, (i // 4) % 3, 1.5] for i in range(24)], dtype=np.float32)
+    columns = b"".join(np.ascontiguousarray(points[:, k]).tobytes() for k in range(3))
+    assert lzf_decompress(LIBLZF_STREAM, len(columns)) == columns
+
+
 def test_bad_point_files_are_named_with_what_is_wrong(tmp_path):
     records = _records(np.random.default_rng(4))
     cases = {
@@ -176,6 +189,11 @@ def test_bad_point_files_are_named_with_what_is_wrong(tmp_path):
         "noxyz.pcd": (b"FIELDS a b c\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "missing field"),
         "garbled.ply": (b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty float x\n", "PLY"),
         "scan.xyz": (b"1 2 3\n", "unknown point file type"),
+        "twice.pcd": (b"FIELDS x y z x\nSIZE 4 4 4 4\nTYPE F F F F\nPOINTS 1\nDATA ascii\n1 2 3 4\n",
+                      "occurs more than once"),
+        "size3.pcd": (b"FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "f3"),
+        "grid.pcd": (b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 3\nHEIGHT 1\nPOINTS 2\nDATA ascii\n",
+                     "POINTS 2 but WIDTH x HEIGHT 3"),
     }
     for name, (content, message) in cases.items():
         (tmp_path / name).write_bytes(content)
@@ -258,3 +276,55 @@ def test_scan_folders_of_mixed_or_bad_files_are_refused_with_their_names(tmp_pat
         seq[1]
     with pytest.raises(KittiFormatError, match="velodyne/, ply/, pcd/"):
         KittiSequence(tmp_path / "elsewhere")
+
+
+def test_a_pcd_header_may_separate_its_words_with_tabs(tmp_path):
+    records = _records(np.random.default_rng(9))
+    header = _pcd_header(records, "binary").replace(b" ", b"\t")
+    (tmp_path / "tabs.pcd").write_bytes(header + records.tobytes())
+    _check(read_point_file(tmp_path / "tabs.pcd"), _expected(records))
+
+
+def test_a_ground_truth_cloud_keeps_every_point_and_ignores_fields_scans_would_read(tmp_path):
+    """points_only: a uint64 time (which PointCloud2 cannot carry) is no obstacle, and a true
+    point at the origin stays."""
+    table = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("timestamp", "<u8")])
+    table["x"] = [0.0, 1.0, 2.0]
+    table["timestamp"] = 1_583_836_591_000_000_000
+    header = (b"VERSION 0.7\nFIELDS x y z timestamp\nSIZE 4 4 4 8\nTYPE F F F U\nWIDTH 3\nHEIGHT 1\n"
+              b"POINTS 3\nDATA binary\n")
+    (tmp_path / "gt.pcd").write_bytes(header + table.tobytes())
+    cloud = read_point_file(tmp_path / "gt.pcd", points_only=True)
+    assert len(cloud.xyz) == 3 and cloud.times is None and cloud.dropped == 0
+    with pytest.raises(PointFileError, match="gt.pcd: .*datatype"):
+        read_point_file(tmp_path / "gt.pcd")  # as a scan, the time field's type is refused
+
+
+def test_absolute_point_times_need_scan_stamps(tmp_path):
+    """Without times.txt or stamps in the names, absolute per-point times cannot be made relative:
+    the reader says so instead of handing on times of 1.6e9 s."""
+    (tmp_path / "pcd").mkdir()
+    rng = np.random.default_rng(10)
+    for k in range(2):
+        points = np.zeros(20, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t", "<f8")])
+        points["x"], points["y"], points["z"] = rng.normal(0, 5, (3, 20))
+        points["t"] = 1_583_836_591.0 + 0.1 * k + np.linspace(0, 0.09, 20)
+        header = (b"FIELDS x y z t\nSIZE 4 4 4 8\nTYPE F F F F\nPOINTS 20\nDATA binary\n")
+        (tmp_path / "pcd" / f"{k:06d}.pcd").write_bytes(header + points.tobytes())
+    with pytest.raises(KittiFormatError, match=r"000000\.pcd: its per-point times are absolute.*times\.txt"):
+        KittiSequence(tmp_path)[0]
+    (tmp_path / "times.txt").write_text("1583836591.0\n1583836591.1\n")
+    np.testing.assert_allclose(KittiSequence(tmp_path)[1].times, np.linspace(0, 0.09, 20), atol=1e-6)
+
+
+def test_names_give_stamps_only_when_they_are_unix_times_that_increase(tmp_path):
+    (tmp_path / "pcd").mkdir()
+    rng = np.random.default_rng(11)
+    for name in ("seq01_000000123", "seq01_000000124", "._seq01_000000125"):  # the last: macOS litter
+        write_pcd(tmp_path / "pcd" / f"{name}.pcd", _records(rng), "binary")
+    seq = KittiSequence(tmp_path)
+    assert len(seq) == 2 and not seq.stamps_given
+    np.testing.assert_allclose(seq.stamps, [0.0, 0.1])
+    for name in ("a1", "a01"):  # equal as numbers: ordered by name, whatever the listing
+        write_pcd(tmp_path / "pcd" / f"{name}.pcd", _records(rng), "binary")
+    assert [f.stem for f in KittiSequence(tmp_path).scan_files][:2] == ["a01", "a1"]

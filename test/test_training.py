@@ -330,7 +330,8 @@ def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp
             "--set", "loss.hessian_samples=16"]
     assert map_tool.main(argv) == 0
     run = json.loads((out / "run.json").read_text())
-    assert run["scans"] == 5 and run["poses"] == "odometry" and "peak_gpu_mb" in run
+    assert run["scans"] == 5 and run["poses"] == "odometry"
+    assert (run["peak_gpu_mb"] is None) == (not torch.cuda.is_available())
     estimated, truth = read_poses_kitti(out / "poses.txt"), KittiSequence(sim).poses[15:]
     np.testing.assert_allclose(estimated[0], truth[0], atol=1e-6)  # the anchor
     gaps = np.linalg.norm(estimated[:, :3, 3] - truth[:, :3, 3], axis=1)

@@ -5,8 +5,8 @@ A sequence folder holds::
     velodyne/NNNNNN.bin        float32 x y z reflectance per point, LiDAR frame (m)
     velodyne_times/NNNNNN.bin  optional, float32 per-point time (s) relative to the scan stamp
     times.txt                  optional, one scan stamp (s) per line; without it scans are 0.1 s apart
-    poses.txt                  optional, one 3x4 row-major pose per line; without it, the
-                               KITTI download's ``dataset/poses/NN.txt`` for ``dataset/sequences/NN``
+    poses.txt                  optional, one 3x4 row-major pose per line; without it, for a folder
+                               ``.../sequences/NN``, the KITTI download's ``.../poses/NN.txt``
     calib.txt                  optional, ``Tr:`` followed by 12 floats, the velodyne -> camera 0 transform
 
 KITTI publishes the poses of the left camera (camera 0): with ``Tr`` as a 4x4 matrix, the LiDAR pose
@@ -17,17 +17,20 @@ The reader also takes the variants other datasets ship with the same text files:
 files (:mod:`.point_files`) in ``velodyne/`` (MaiCity: ``velodyne/*.ply``), ``ply/`` or ``pcd/``
 (the Newer College examples of SHINE-Mapping and PIN-SLAM), per-point times then read from the
 file's time field. Scan files are ordered by name, numbers compared as numbers. Without
-``times.txt``, names that end in ``<seconds>_<nanoseconds>`` (Newer College's
-``cloud_1583836591_182590976.pcd``) give the stamps.
+``times.txt``, names that end in ``<UNIX seconds>_<nanoseconds>`` (Newer College's
+``cloud_1583836591_182590976.pcd``) give the stamps; files beginning with a dot are skipped.
 """
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
+
+from msg_adapters.point_cloud2 import ABSOLUTE_TIME_MEDIAN
 
 from ..atomic import write_bytes
 from .point_files import SUFFIXES as POINT_FILE_SUFFIXES, PointFileError, read_point_file
@@ -42,18 +45,22 @@ def scan_folder(path: str | Path) -> Path | None:
     return next((Path(path) / name for name in SCAN_FOLDERS if (Path(path) / name).is_dir()), None)
 
 
-def _natural_key(file: Path) -> list:
-    """Sort key of a file name that compares runs of digits as numbers (scan_9 before scan_10)."""
-    return [(0, int(part), "") if part.isdigit() else (1, 0, part)
-            for part in re.split(r"(\d+)", file.name) if part]
+def _natural_key(file: Path) -> tuple:
+    """Sort key of a file that compares runs of digits in its stem as numbers (scan_9 before
+    scan_10); equal keys (a01, a1) fall back to the name, so the order never depends on the listing."""
+    parts = [(0, int(part), "") if part.isdigit() else (1, 0, part)
+             for part in re.split(r"(\d+)", file.stem) if part]
+    return parts, file.name
 
 
 def _stamps_from_names(files: list[Path]) -> np.ndarray | None:
-    """Stamps (s) from names ending in ``<seconds>_<nanoseconds>`` when every name does, else None."""
-    matches = [re.search(r"(\d+)_(\d{9})$", f.stem) for f in files]
+    """Stamps (s) from names ending in ``<seconds>_<nanoseconds>``, with UNIX seconds (9 digits or
+    more), when every name has one and they increase; else None."""
+    matches = [re.search(r"(\d{9,})_(\d{9})$", f.stem) for f in files]
     if not all(matches):
         return None
-    return np.array([int(m.group(1)) + int(m.group(2)) * 1e-9 for m in matches])
+    stamps = np.array([int(m.group(1)) + int(m.group(2)) * 1e-9 for m in matches])
+    return stamps if np.all(np.diff(stamps) > 0) else None
 
 
 class KittiFormatError(ValueError):
@@ -149,7 +156,8 @@ class KittiSequence:
             folders = ", ".join(f"{name}/" for name in SCAN_FOLDERS)
             raise KittiFormatError(f"{self.path / 'velodyne'}: folder missing (expected velodyne/NNNNNN.bin "
                                    f"scans, or .ply / .pcd scans in one of {folders})")
-        self.scan_files = sorted((f for f in scans.iterdir() if f.suffix.lower() in SCAN_SUFFIXES),
+        self.scan_files = sorted((f for f in scans.iterdir()
+                                  if f.suffix.lower() in SCAN_SUFFIXES and not f.name.startswith(".")),
                                  key=_natural_key)
         if not self.scan_files:
             raise KittiFormatError(f"{scans}: no scans ({', '.join(SCAN_SUFFIXES)} files)")
@@ -164,9 +172,11 @@ class KittiSequence:
                 if size % 16:
                     raise KittiFormatError(f"{file}: size {size} B is not a multiple of 16 "
                                            "(float32 x y z reflectance)")
-        self.indices = [int(f.stem) if f.stem.isdigit() else k for k, f in enumerate(self.scan_files)]
+        numbered = all(f.stem.isdigit() for f in self.scan_files)
+        self.indices = [int(f.stem) if numbered else k for k, f in enumerate(self.scan_files)]
 
         times_file = self.path / "times.txt"
+        self.stamps_given = True  # False: scans spaced DEFAULT_SCAN_PERIOD apart from 0
         if times_file.exists():
             self.stamps = _read_rows(times_file, 1)[:, 0]
             self._check_count(times_file, len(self.stamps), "stamps")
@@ -174,6 +184,7 @@ class KittiSequence:
             self.stamps = _stamps_from_names(self.scan_files)
             if self.stamps is None:
                 self.stamps = DEFAULT_SCAN_PERIOD * np.arange(len(self.scan_files), dtype=np.float64)
+                self.stamps_given = False
 
         self.poses = self._read_lidar_poses()
 
@@ -193,8 +204,9 @@ class KittiSequence:
     def _read_lidar_poses(self) -> np.ndarray | None:
         """(M, 4, 4) T_world_lidar from poses.txt or ../../poses/NN.txt (and calib.txt), or None."""
         poses_file = self.path / "poses.txt"
-        if not poses_file.exists():
-            poses_file = self.path.resolve().parent.parent / "poses" / f"{self.path.resolve().name}.txt"
+        sequence = Path(os.path.abspath(self.path))  # as the user names it: symlinks not followed
+        if not poses_file.exists() and sequence.parent.name == "sequences":
+            poses_file = sequence.parent.parent / "poses" / f"{sequence.name}.txt"
         if not poses_file.exists():
             return None
         poses = read_poses_kitti(poses_file)
@@ -220,6 +232,11 @@ class KittiSequence:
                 cloud = read_point_file(file, stamp)
             except PointFileError as exc:
                 raise KittiFormatError(str(exc)) from None
+            if (not self.stamps_given and cloud.times is not None
+                    and np.median(cloud.times) > ABSOLUTE_TIME_MEDIAN):
+                raise KittiFormatError(f"{file}: its per-point times are absolute (UNIX time), but the "
+                                       "sequence gives no scan stamps: add times.txt (one stamp per "
+                                       "scan, s, on the clock of those times)")
             intensity = (np.zeros(len(cloud.xyz), np.float32) if cloud.intensity is None
                          else cloud.intensity)
             times = None if cloud.times is None else cloud.times.astype(np.float32)

@@ -18,12 +18,14 @@ be in the sensor frame, as LiDAR drivers and dataset tools write them.
 """
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
-from msg_adapters.point_cloud2 import DATATYPES, Cloud, CloudError, read_cloud
+from msg_adapters.point_cloud2 import DATATYPES, Cloud, read_cloud
+from msg_adapters.poses import split_seconds
 
 SUFFIXES = (".ply", ".pcd")
 _DATATYPE_OF = {code: datatype for datatype, code in DATATYPES.items()}  # "f4" -> 7, ...
@@ -34,49 +36,54 @@ class PointFileError(ValueError):
     """A point file is malformed, of an unsupported kind, or has no valid point."""
 
 
-def read_point_file(path: str | Path, stamp: float = 0.0) -> Cloud:
+def read_point_file(path: str | Path, stamp: float = 0.0, points_only: bool = False) -> Cloud:
     """Read the valid points of one ``.ply`` or ``.pcd`` scan.
 
     Args:
         path: the file.
         stamp: the scan's time (s); absolute per-point times are made relative to it.
+        points_only: read x, y, z alone, and keep points at exactly (0, 0, 0) (a ground-truth
+            cloud rather than a scan: its other fields, whatever their type, are ignored).
 
     Returns:
         a :class:`msg_adapters.point_cloud2.Cloud`: xyz (N, 3) float32 (m), intensity (N,) or None,
         times (N,) float64 s relative to ``stamp`` or None, ring, and how many points were dropped.
 
     Raises:
-        PointFileError: unknown suffix, malformed header or data, missing x/y/z, no valid point.
+        PointFileError: unknown suffix, malformed header or data, missing x/y/z, no valid point;
+            the message starts with the file's path.
     """
     path = Path(path)
     suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise PointFileError(f"{path}: unknown point file type (expected one of {', '.join(SUFFIXES)})")
     try:
-        if suffix == ".ply":
-            records = _ply_records(path)
-        elif suffix == ".pcd":
-            records = _pcd_records(path)
-        else:
-            raise PointFileError(f"{path}: unknown point file type (expected one of {', '.join(SUFFIXES)})")
-        return read_cloud(_as_message(records, stamp))
-    except CloudError as exc:
+        records = _ply_records(path) if suffix == ".ply" else _pcd_records(path)
+        if points_only:
+            missing = [n for n in "xyz" if n not in records.dtype.names]
+            if missing:
+                raise PointFileError(f"{path}: missing field(s) {', '.join(missing)}")
+            records = records[["x", "y", "z"]]
+        return read_cloud(_as_message(records, stamp), drop_zero=not points_only)
+    except PointFileError:
+        raise
+    except (ValueError, TypeError) as exc:  # CloudError, or numpy refusing a garbled table
         raise PointFileError(f"{path}: {exc}") from None
 
 
 def _as_message(records: np.ndarray, stamp: float) -> SimpleNamespace:
     """A PointCloud2-shaped view (little-endian, one row) of a 1-D structured array of points."""
+    little = np.dtype([(name, records.dtype.fields[name][0].newbyteorder("<"))
+                       for name in records.dtype.names])  # packed, in the records' field order
     fields = []
-    for name in records.dtype.names:
-        dtype, offset = records.dtype.fields[name][:2]
-        base = dtype.base
-        code = _DATATYPE_OF.get(f"{base.kind}{base.itemsize}", 0)  # 0: a type PointCloud2 lacks
+    for name in little.names:
+        dtype, offset = little.fields[name][:2]
+        code = _DATATYPE_OF.get(f"{dtype.base.kind}{dtype.base.itemsize}", 0)  # 0: a type PointCloud2 lacks
         fields.append(SimpleNamespace(name=name, offset=offset, datatype=code,
                                       count=max(1, int(np.prod(dtype.shape)))))
-    little = np.dtype([(name, records.dtype.fields[name][0].newbyteorder("<"))
-                       for name in records.dtype.names])
     data = np.ascontiguousarray(records.astype(little)).view(np.uint8).reshape(-1)
-    sec = int(np.floor(stamp))
-    header = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=int(round((stamp - sec) * 1e9))),
-                             frame_id="")
+    sec, nanosec = split_seconds(stamp)
+    header = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec), frame_id="")
     return SimpleNamespace(header=header, height=1, width=len(records), fields=fields,
                            is_bigendian=False, point_step=little.itemsize,
                            row_step=little.itemsize * len(records), data=data)
@@ -119,17 +126,21 @@ def _pcd_records(path: Path) -> np.ndarray:
         line = blob[offset:end].decode("ascii", errors="replace").strip()
         offset = end + 1
         if line and not line.startswith("#"):
-            key, _, value = line.partition(" ")
-            header[key.upper()] = value.split()
+            key, *values = line.split()
+            header[key.upper()] = values
     try:
         names = header["FIELDS"]
         sizes = [int(v) for v in header["SIZE"]]
         kinds = header["TYPE"]
         counts = [int(v) for v in header.get("COUNT", ["1"] * len(names))]
-        points = int(header["POINTS"][0]) if "POINTS" in header else (
-            int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0]))
+        grid = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0]) if "WIDTH" in header else None
+        points = int(header["POINTS"][0]) if "POINTS" in header else grid
+        if points is None:
+            raise KeyError("'POINTS' (and 'WIDTH')")
     except (KeyError, IndexError, ValueError) as exc:
         raise PointFileError(f"{path}: PCD header lacks or garbles {exc}") from None
+    if grid is not None and grid != points:
+        raise PointFileError(f"{path}: PCD header has POINTS {points} but WIDTH x HEIGHT {grid}")
     if not len(names) == len(sizes) == len(kinds) == len(counts):
         raise PointFileError(f"{path}: PCD header has {len(names)} FIELDS, {len(sizes)} SIZE, "
                              f"{len(kinds)} TYPE and {len(counts)} COUNT entries")
@@ -158,12 +169,12 @@ def _pcd_ascii(path: Path, body: bytes, dtype: np.dtype, points: int) -> np.ndar
     """ASCII PCD rows (one point per line, every field's values in order) -> records."""
     width = sum(max(1, int(np.prod(dtype[n].shape))) for n in dtype.names)
     try:
-        values = np.array(body.split(), dtype=np.float64)
+        table = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2)
     except ValueError as exc:
-        raise PointFileError(f"{path}: ASCII PCD data is not numeric ({exc})") from None
-    if values.size != points * width:
-        raise PointFileError(f"{path}: {values.size} ASCII values for {points} points of {width}")
-    table = values.reshape(points, width)
+        raise PointFileError(f"{path}: ASCII PCD data is not a table of numbers ({exc})") from None
+    if table.size != points * width:
+        raise PointFileError(f"{path}: {table.size} ASCII values for {points} points of {width}")
+    table = table.reshape(points, width)
     records = np.zeros(points, dtype=dtype)
     column = 0
     for name in dtype.names:

@@ -92,8 +92,9 @@ def main(argv: list[str] | None = None) -> int:
             warnings.simplefilter("always")
             region = None
             if others:
-                region = metrics.common_region([metrics.coverage_samples(m) for m in [pred, *others]],
-                                               voxel=args.region_voxel)
+                region = metrics.common_region(
+                    [metrics.coverage_samples(m, args.region_voxel) for m in [pred, *others]],
+                    voxel=args.region_voxel)
             pred_points, gt_points = metrics.prepare_points(pred, gt, cfg, region)
     except ValueError as exc:
         print(f"evaluate: error: {args.pred} against {args.gt}: {exc}", file=sys.stderr)
