@@ -182,6 +182,22 @@ def test_simulate_takes_the_sensor_model_from_its_options(tmp_path):
     scene = json.loads((tmp_path / "lossy" / "scene.json").read_text())
     assert scene["lidar"]["rate"] == 20.0 and scene["lidar"]["dropout"] == 0.3
 
+
+def test_simulate_takes_street_settings_and_names_a_wrong_one(tmp_path, capsys):
+    out = tmp_path / "narrow"
+    argv = ["--frames", "1", "--beams", "8", "--columns", "64", "--out", str(out),
+            "--street", "road_width=6", "--street", "building_height=[30, 31]"]
+    assert simulate.main(argv) == 0
+    street = json.loads((out / "scene.json").read_text())["street"]
+    assert street["road_width"] == 6 and street["building_height"] == [30.0, 31.0]
+    top = trimesh.load(out / "gt_mesh.ply").bounds[1, 2]
+    assert 30.0 <= top <= 31.0 + 0.15  # on the sidewalk; the default buildings are at most 24 m tall
+    for bad, message in [("rood_width=6", "rood_width: not a street setting"),
+                         ("building_height=[4, 3]", "lo <= hi"), ("length=10", "follows from --frames")]:
+        with pytest.raises(SystemExit) as exit_info:
+            simulate.main(["--out", str(tmp_path / "bad"), "--street", bad])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
 @pytest.mark.parametrize("distortion", [True, False])
 def test_simulated_point_times_say_whether_the_sensor_moved_in_the_sweep(tmp_path, distortion):
     """Firing times only with --distortion: a sweep taken from one pose has all its points at the

@@ -88,6 +88,24 @@ def _frames(mesh, trajectory: Trajectory, lidar_cfg: LidarConfig, count: int, di
                     stamp=k / lidar_cfg.rate, pose=start, index=k)
 
 
+def _street_settings(items: list[str]) -> dict:
+    """``KEY=VALUE`` items -> StreetConfig keyword arguments (YAML values; lists become ranges)."""
+    import yaml
+
+    settable = {f.name for f in dataclasses.fields(StreetConfig)} - {"length", "seed"}
+    settings = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ValueError(f"--street {item!r}: expected KEY=VALUE")
+        if key not in settable:
+            raise ValueError(f"--street {key}: not a street setting (one of {', '.join(sorted(settable))}; "
+                             "the length follows from --frames and --speed, the seed is --seed)")
+        parsed = yaml.safe_load(value)
+        settings[key] = tuple(parsed) if isinstance(parsed, list) else parsed
+    return settings
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="simulate",
@@ -116,6 +134,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="probability that a return is lost")
     parser.add_argument("--min-range", type=float, default=sensor.min_range, help="minimum range (m)")
     parser.add_argument("--max-range", type=float, default=sensor.max_range, help="maximum range (m)")
+    parser.add_argument("--street", action="append", default=[], metavar="KEY=VALUE",
+                        help="a street layout setting of datasets.scene.StreetConfig, e.g. road_width=8 or "
+                             "'building_height=[10, 30]' (a range lo, hi), YAML value syntax; repeatable")
     parser.add_argument("--distortion", action="store_true",
                         help="move the sensor during each sweep (points in the sensor frame at their capture time)")
     parser.add_argument("--bag", action="store_true",
@@ -137,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     trajectory = Trajectory(speed=args.speed)
     travel = args.speed * args.frames / lidar_cfg.rate
-    street_cfg = StreetConfig(length=2.0 * trajectory.start_x + travel, seed=args.seed)
+    try:
+        street_cfg = StreetConfig(length=2.0 * trajectory.start_x + travel, seed=args.seed,
+                                  **_street_settings(args.street))
+    except ValueError as error:
+        parser.error(str(error))
 
     out_dir: Path = args.out
     out_dir.mkdir(parents=True, exist_ok=True)
