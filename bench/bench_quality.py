@@ -51,7 +51,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from hessianforge_ros import atomic, metrics
-from hessianforge_ros.config import load_config
+from hessianforge_ros.config import load_config, parse_assignments
 
 ROWS = {
     "plain": "plain MLP",
@@ -789,11 +789,7 @@ def main(argv=None) -> int:
     simulated = simulate(sim_dir, args)
     sim_s = time.perf_counter() - t0
 
-    overrides = {}
-    if args.cpu_small:
-        import yaml
-        overrides = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in CPU_SMALL)}
-    cfg = load_config(args.params, overrides=overrides)
+    cfg = load_config(args.params, overrides=parse_assignments(CPU_SMALL if args.cpu_small else []))
     gt = metrics.load_mesh(sim_dir / "gt_mesh.ply")
     print(f"TSDF row: {TSDF_NOTE}")
 

@@ -26,6 +26,21 @@ class ConfigError(ValueError):
     """A configuration key is unknown, of the wrong type, or out of range."""
 
 
+def parse_assignments(items: list[str], option: str = "--set") -> dict[str, Any]:
+    """Command-line ``KEY=VALUE`` items -> {key: value}, each value in YAML syntax (``10``,
+    ``'off'``, ``[1, 2]``). A malformed item raises :class:`ConfigError` naming ``option``."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"{option} {item!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{option} {item!r}: the value is not YAML ({exc})") from None
+    return out
+
+
 def _f(default, help: str, *, min=None, max=None, min_exclusive=False, choices=None):
     """A dataclass field with validation metadata."""
     meta = {"help": help, "min": min, "max": max, "min_exclusive": min_exclusive, "choices": choices}

@@ -69,3 +69,14 @@ def test_files_without_parameters_for_this_node_are_rejected(tmp_path):
         load_config(write(tmp_path, "other_node:\n  ros__parameters: {}\n"))
     with pytest.raises(ConfigError, match="cannot read params file"):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_command_line_assignments_take_yaml_values_and_name_a_bad_item():
+    from hessianforge_ros.config import ConfigError, parse_assignments
+    assert parse_assignments(["a.b=10", "c='off'", "d=[1, 2]", "e = x=y"]) == {
+        "a.b": 10, "c": "off", "d": [1, 2], "e": "x=y"}
+    for item in ("novalue", "=3"):
+        with pytest.raises(ConfigError, match=f"--street '{item}': expected KEY=VALUE"):
+            parse_assignments([item], "--street")
+    with pytest.raises(ConfigError, match="not YAML"):
+        parse_assignments(["k=[1, 2"])

@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import atomic
-from ..config import ConfigError, describe, load_config, to_flat
+from ..config import ConfigError, describe, load_config, parse_assignments, to_flat
 from ..datasets.kitti import KittiSequence, scan_folder
 from ..datasets.lidar import pose_at
 
@@ -101,17 +101,6 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
-def _overrides(items):
-    import yaml
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
-        out[key.strip()] = yaml.safe_load(value)
-    return out
-
-
 def _peak_gpu_mb() -> float | None:
     """Peak GPU memory torch allocated in this process (MB), or None on a machine without CUDA."""
     import torch
@@ -121,7 +110,7 @@ def _peak_gpu_mb() -> float | None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        cfg = load_config(args.params, overrides=_overrides(args.set))
+        cfg = load_config(args.params, overrides=parse_assignments(args.set))
     except ConfigError as exc:
         print(f"map: {exc}", file=sys.stderr)
         return 2

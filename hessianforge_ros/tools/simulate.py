@@ -29,6 +29,7 @@ from tqdm import tqdm
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from hessianforge_ros.atomic import export_mesh, write_text
+from hessianforge_ros.config import parse_assignments
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
 from hessianforge_ros.datasets.lidar import LidarConfig, scan
 from hessianforge_ros.datasets.scene import StreetConfig, make_street
@@ -89,22 +90,15 @@ def _frames(mesh, trajectory: Trajectory, lidar_cfg: LidarConfig, count: int, di
 
 
 def _street_settings(items: list[str]) -> dict:
-    """``KEY=VALUE`` items -> StreetConfig keyword arguments (YAML values; lists become ranges)."""
-    import yaml
-
+    """``--street KEY=VALUE`` items -> StreetConfig keyword arguments (lists become ranges)."""
     settable = {f.name for f in dataclasses.fields(StreetConfig)} - {"length", "seed"}
-    settings = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep:
-            raise ValueError(f"--street {item!r}: expected KEY=VALUE")
+    settings = parse_assignments(items, "--street")
+    for key in settings:
         if key not in settable:
             raise ValueError(f"--street {key}: not a street setting (one of {', '.join(sorted(settable))}; "
                              "the length follows from --frames and --speed, the seed is --seed)")
-        parsed = yaml.safe_load(value)
-        settings[key] = tuple(parsed) if isinstance(parsed, list) else parsed
-    return settings
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()}
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
