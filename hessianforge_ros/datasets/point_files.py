@@ -79,8 +79,7 @@ def _as_message(records: np.ndarray, stamp: float) -> SimpleNamespace:
     for name in little.names:
         dtype, offset = little.fields[name][:2]
         code = _DATATYPE_OF.get(f"{dtype.base.kind}{dtype.base.itemsize}", 0)  # 0: a type PointCloud2 lacks
-        fields.append(SimpleNamespace(name=name, offset=offset, datatype=code,
-                                      count=max(1, int(np.prod(dtype.shape)))))
+        fields.append(SimpleNamespace(name=name, offset=offset, datatype=code, count=_count(dtype)))
     data = np.ascontiguousarray(records.astype(little)).view(np.uint8).reshape(-1)
     sec, nanosec = split_seconds(stamp)
     header = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec), frame_id="")
@@ -88,6 +87,11 @@ def _as_message(records: np.ndarray, stamp: float) -> SimpleNamespace:
                            is_bigendian=False, point_step=little.itemsize,
                            row_step=little.itemsize * len(records), data=data)
 
+
+
+def _count(field: np.dtype) -> int:
+    """Values per point of a field's dtype: 1, or the length of a COUNT > 1 sub-array."""
+    return max(1, int(np.prod(field.shape)))
 
 def _ply_records(path: Path) -> np.ndarray:
     """The vertex table of a PLY file as a structured array (one record per point).
@@ -167,7 +171,7 @@ def _pcd_records(path: Path) -> np.ndarray:
 
 def _pcd_ascii(path: Path, body: bytes, dtype: np.dtype, points: int) -> np.ndarray:
     """ASCII PCD rows (one point per line, every field's values in order) -> records."""
-    width = sum(max(1, int(np.prod(dtype[n].shape))) for n in dtype.names)
+    width = sum(_count(dtype[n]) for n in dtype.names)
     try:
         table = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2)
     except ValueError as exc:
@@ -178,7 +182,7 @@ def _pcd_ascii(path: Path, body: bytes, dtype: np.dtype, points: int) -> np.ndar
     records = np.zeros(points, dtype=dtype)
     column = 0
     for name in dtype.names:
-        count = max(1, int(np.prod(dtype[name].shape)))
+        count = _count(dtype[name])
         records[name] = table[:, column:column + count].reshape(records[name].shape)
         column += count
     return records
@@ -202,8 +206,7 @@ def _pcd_compressed(path: Path, body: bytes, dtype: np.dtype, points: int) -> np
     start = 0
     for name in dtype.names:
         field = dtype[name]
-        column = np.frombuffer(raw, dtype=field.base, count=points * max(1, int(np.prod(field.shape))),
-                               offset=start)
+        column = np.frombuffer(raw, dtype=field.base, count=points * _count(field), offset=start)
         records[name] = column.reshape(records[name].shape)
         start += points * field.itemsize
     return records
