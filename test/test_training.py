@@ -288,6 +288,11 @@ def test_spread_picks_evenly_including_both_ends():
     assert spread(3, 8).tolist() == [0, 1, 2]
     assert len(set(spread(1001, 64).tolist())) == 64
 
+# `map` settings small enough for a test: a narrow decoder, few rays, small batches.
+TINY_MAP = ["--set", "decoder.hidden_dim=16", "--set", "decoder.latent_dim=4", "--set", "sampling.rays_per_scan=2000",
+            "--set", "trainer.batch_size=512", "--set", "loss.hessian_samples=16"]
+
+
 def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     # run.json keeps, per scan, the largest value of each loss term over its steps: the record
     # that shows a diverging run without a hand-made log.
@@ -297,9 +302,7 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     assert simulate.main(["--frames", "3", "--beams", "16", "--columns", "256", "--out", str(sim)]) == 0
     out = tmp_path / "map"
     argv = [str(sim), "--poses", "gt", "--out", str(out), "--steps", "4", "--final-steps", "3", "--no-refine",
-            "--set", "decoder.hidden_dim=16", "--set", "decoder.latent_dim=4",
-            "--set", "sampling.rays_per_scan=2000", "--set", "trainer.batch_size=512",
-            "--set", "loss.hessian_samples=16"]
+            *TINY_MAP]
     assert map_tool.main(argv) == 0
     run = json.loads((out / "run.json").read_text())
     assert run["scans"] == 3 and run["steps"] == 3 * 4 + 3 and run["timing"]["final_s"] > 0
@@ -325,9 +328,7 @@ def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp
                           "--bag"]) == 0
     out = tmp_path / "map"
     argv = [str(sim / "bag"), "--start", "15", "--poses", "odometry", "--out", str(out), "--steps", "2",
-            "--final-steps", "0", "--no-refine", "--set", "decoder.hidden_dim=16", "--set", "decoder.latent_dim=4",
-            "--set", "sampling.rays_per_scan=2000", "--set", "trainer.batch_size=512",
-            "--set", "loss.hessian_samples=16"]
+            "--final-steps", "0", "--no-refine", *TINY_MAP]
     assert map_tool.main(argv) == 0
     run = json.loads((out / "run.json").read_text())
     assert run["scans"] == 5 and run["poses"] == "odometry"
