@@ -66,18 +66,18 @@ def max_rss_bytes() -> int:
 # ---------------------------------------------------------------------------- training steps
 def step_worker(spec: dict) -> dict:
     """Run in a fresh process: build a trainer, time its steps, measure peak memory."""
-    from hessianforge_ros.trainer import Trainer
+    from hessianforge_ros.mapper import Mapper
 
     cfg = config_from_flat({"trainer.batch_size": spec["batch"], "loss.hessian_mode": spec["mode"],
                             "loss.hessian_samples": spec["hessian_samples"],
                             "trainer.torch_threads": spec["threads"],
                             "trainer.device": spec["device"]})
-    trainer = Trainer(cfg)
-    device = trainer.device
+    mapper = Mapper(cfg, use_odometry=False)
+    device = mapper.device
     rng = np.random.default_rng(0)
     for origin in SCAN_ORIGINS:
         noisy, _ = scenes.scan(origin, noise=0.02, rng=rng, max_range=20.0)
-        trainer.add_scan(noisy, origin)
+        mapper.ingest(noisy, origin)
     sync(device)
     rss_before = max_rss_bytes()
     if device.type == "cuda":
@@ -87,7 +87,7 @@ def step_worker(spec: dict) -> dict:
     def timed_step() -> float:
         sync(device)
         start = time.perf_counter()
-        losses = trainer.step()
+        losses = mapper.step()
         sync(device)
         if spec["mode"] != "off" and "hessian" not in losses:
             raise RuntimeError("the Hessian term was not computed (no admissible samples)")

@@ -41,8 +41,9 @@ from hessianforge_ros.config import config_from_flat  # noqa: E402
 from hessianforge_ros.device import pick_device  # noqa: E402
 from hessianforge_ros.field import NeuralSDF  # noqa: E402
 from hessianforge_ros.mesher import Mesher  # noqa: E402
-from hessianforge_ros.sampling import SURFACE, approach, sample_scan  # noqa: E402
-from hessianforge_ros.trainer import Trainer  # noqa: E402
+from hessianforge_ros.ingest import scan_leaves  # noqa: E402
+from hessianforge_ros.mapper import Mapper  # noqa: E402
+from hessianforge_ros.sampling import SURFACE, sample_scan  # noqa: E402
 
 
 class AnalyticSDF(NeuralSDF):
@@ -88,24 +89,23 @@ def build_fields(kinds, n_scans, max_range, train_steps, device) -> dict:
     fields, info = {}, {}
     if "neural" in kinds:
         start = time.perf_counter()
-        trainer = Trainer(cfg)
+        mapper = Mapper(cfg, use_odometry=False)
         for origin, noisy, _ in scans:
-            trainer.train_scan(noisy, origin, steps=train_steps)
-        fields["neural"] = trainer.snapshot()
+            mapper.integrate(noisy, origin, steps=train_steps)
+        fields["neural"] = mapper.trainer.snapshot()
         info["train_s"] = time.perf_counter() - start
-        info["train_steps"] = trainer.stats.steps
+        info["train_steps"] = mapper.stats.steps
     if "analytic" in kinds:
         field = AnalyticSDF(cfg.octree, cfg.decoder, device)
-        gen = torch.Generator().manual_seed(0)
+        rng = np.random.default_rng(0)
         for origin, _, exact in scans:
-            hits = torch.from_numpy(exact).to(device)
-            sensor = torch.tensor(origin, dtype=torch.float32, device=device)
-            samples = sample_scan(hits, sensor, cfg.sampling, gen)
+            samples = sample_scan(exact, origin, cfg.sampling, rng).to(device)
             surface = samples.points[samples.kind == SURFACE]
             field.octree.allocate(surface)
-            field.octree.add_support(surface)  # as the trainer counts its samples
-            field.octree.add_seen(approach(hits, sensor, cfg.sampling, cfg.mesher.free_side_depth,
-                                           field.octree.ray_step))
+            field.octree.add_support(surface)  # as training counts its samples
+            _, seen = scan_leaves(exact, origin, cfg.octree.leaf_size, cfg.sampling.surface_sigma,
+                                  cfg.mesher.free_side_depth, 0.0)
+            field.octree.add_seen_leaves(torch.from_numpy(seen).to(device), unique=True)
         fields["analytic"] = field
     return fields, info
 

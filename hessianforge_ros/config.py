@@ -102,6 +102,7 @@ class LossConfig:
     eikonal_weight: float = _f(0.1, "lambda2: (|grad u| - 1)^2 on near-surface samples", min=0.0)
     eikonal_band: float = _f(0.3, "|label| below which a sample is near-surface (m)", min=0.0,
                              min_exclusive=True)
+    eikonal_samples: int = _f(512, "near-surface samples per step given the Eikonal term", min=1)
     hessian_weight: float = _f(1e-6, "lambda3: biharmonic energy |lap^2 u|^2 (m^6 scale)", min=0.0)
     hessian_mode: str = _f("hybrid", "off | hybrid (autograd Laplacian + finite-difference "
                            "Laplacian of it) | autograd (reference, 4th order by autograd)",
@@ -124,7 +125,9 @@ class ReplayConfig:
 class TrainerConfig:
     steps_per_scan: int = _f(20, "optimiser steps run for each new scan", min=0)
     batch_size: int = _f(8192, "samples per step", min=1)
-    replay_fraction: float = _f(0.5, "share of each batch drawn from past scans", min=0.0, max=1.0)
+    replay_fraction: float = _f(0.5, "share of each batch drawn from the whole replay buffer; the rest "
+                                "comes from the samples of the newest scans", min=0.0, max=1.0)
+    recent_scans: int = _f(1, "scans counted as newest for the rest of each batch", min=1)
     learning_rate: float = _f(0.01, "Adam learning rate for features and decoder", min=0.0,
                               min_exclusive=True)
     decoder_weight_decay: float = _f(0.0, "L2 decay on decoder weights", min=0.0)

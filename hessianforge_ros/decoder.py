@@ -13,13 +13,16 @@ reduced by trilinear interpolation). ``PlainDecoder`` is the SHINE-style ablatio
 sum of the level features.
 
 Activations are smooth (the Hessian loss needs non-zero second and fourth derivatives; ReLU has none).
+Both decoders run on :class:`~hessianforge_ros.jets.Jet` inputs, which carry derivatives along x, y,
+z through the layers (forward mode) for the Eikonal and Laplacian terms; plain tensors go the same way.
 """
 from __future__ import annotations
 
-from torch import nn
 import torch
+from torch import nn
 
 from .config import DecoderConfig
+from .jets import Jet
 
 
 def _activation(cfg: DecoderConfig) -> nn.Module:
@@ -45,7 +48,18 @@ def mlp(cfg: DecoderConfig, n_in: int, n_out: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class VCycleDecoder(nn.Module):
+class _Decoder(nn.Module):
+    """(N,L,H) level features -> (N,) signed distance, by way of :meth:`forward_jet`."""
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.forward_jet([Jet(features[:, l]) for l in range(features.shape[1])]).value[:, 0]
+
+    def forward_jet(self, levels: list[Jet]) -> Jet:
+        """Per-level feature jets (H wide) -> the signed distance's jet (1 wide)."""
+        raise NotImplementedError
+
+
+class VCycleDecoder(_Decoder):
     """(N,L,H) level features -> (N,) signed distance; 2L MLPs."""
 
     def __init__(self, cfg: DecoderConfig, levels: int, feature_dim: int):
@@ -57,26 +71,29 @@ class VCycleDecoder(nn.Module):
         self.up = nn.ModuleList(
             [mlp(cfg, c + (c if l < levels - 1 else 0), 1 if l == 0 else c) for l in range(levels)])
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
+    def forward_jet(self, levels: list[Jet]) -> Jet:
         d = []
         for l in range(self.levels):
-            x = features[:, l] if l == 0 else torch.cat([features[:, l], d[-1]], dim=-1)
-            d.append(self.down[l](x))
-        u = self.up[-1](d[-1])
+            x = levels[l] if l == 0 else Jet.cat([levels[l], d[-1]])
+            d.append(x.through(self.down[l]))
+        u = d[-1].through(self.up[-1])
         for l in range(self.levels - 2, -1, -1):
-            u = self.up[l](torch.cat([d[l], u], dim=-1))
-        return u[:, 0]
+            u = Jet.cat([d[l], u]).through(self.up[l])
+        return u
 
 
-class PlainDecoder(nn.Module):
+class PlainDecoder(_Decoder):
     """(N,L,H) -> (N,): one MLP on the features summed over levels (the ablation baseline)."""
 
     def __init__(self, cfg: DecoderConfig, levels: int, feature_dim: int):
         super().__init__()
         self.net = mlp(cfg, feature_dim, 1)
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.net(features.sum(dim=1))[:, 0]
+    def forward_jet(self, levels: list[Jet]) -> Jet:
+        total = levels[0]
+        for jet in levels[1:]:
+            total = total + jet
+        return total.through(self.net)
 
 
 def make_decoder(cfg: DecoderConfig, levels: int, feature_dim: int) -> nn.Module:

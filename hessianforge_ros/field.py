@@ -10,7 +10,8 @@ from torch import nn
 
 from .config import DecoderConfig, OctreeConfig
 from .decoder import make_decoder
-from .octree import FeatureOctree
+from .octree import FeatureOctree, Lookup
+from .runtime import flush_denormals
 
 
 class NeuralSDF(nn.Module):
@@ -27,6 +28,33 @@ class NeuralSDF(nn.Module):
         feats, inside = self.octree.interpolate(points)
         return self.decoder(feats), inside
 
+    def derivatives(self, lookup: Lookup, corner_features: list[torch.Tensor] | None = None,
+                    order: int = 1, rows: int | None = None):
+        """The field at looked-up points with its spatial derivatives, by forward mode (``jets``).
+
+        Args: lookup of N points (``octree.locate``); corner_features: per level (N,8,H), default
+        the octree's own (pass a gathered subset to train only the rows used); order 1: the
+        gradient, 2: also the Laplacian, of the first ``rows`` points (default all N).
+        Returns sdf (N,) m, gradient (M,3), Laplacian (M,) 1/m (None below ``order``).
+        """
+        feats = self.octree.corner_features(lookup) if corner_features is None else corner_features
+        u = self.decoder.forward_jet(self.octree.interpolate_jets(lookup, feats, order, rows))
+        grad = u.d1[..., 0].T if order >= 1 else None
+        lap = u.d2[..., 0].sum(dim=0) if order >= 2 else None
+        return u.value[:, 0], grad, lap
+
+    def evaluate(self, points: torch.Tensor, lookup: Lookup, corner_features: list[torch.Tensor]
+                 ) -> torch.Tensor:
+        """(N,) sdf at ``points`` (N,3) looked up in ``lookup``, from given per-level corner
+        features (N,8,H), differentiable in the points (for nested reverse-mode derivatives)."""
+        levels = []
+        for level, feats in enumerate(corner_features):
+            frac = points / self.octree.node_size(level)
+            frac = frac - torch.floor(frac.detach())
+            w = self.octree.weights(frac, level)[0]
+            levels.append(torch.einsum("nc,nch->nh", w, feats))
+        return self.decoder(torch.stack(levels, dim=1))
+
     def sdf(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) signed distance only (the form the losses differentiate)."""
         return self(points)[0]
@@ -38,6 +66,7 @@ class NeuralSDF(nn.Module):
         Returns sdf (N,) metres, NaN outside the mapped region, and inside (N,) bool. The decoder
         only runs on inside points.
         """
+        flush_denormals()
         points = points.to(self.device_, torch.float32)
         inside = self.octree.inside(points)
         sdf = torch.full((points.shape[0],), float("nan"), device=self.device_)
@@ -49,7 +78,9 @@ class NeuralSDF(nn.Module):
 
     def frozen_copy(self) -> "NeuralSDF":
         """An independent copy without gradients, for meshing while training goes on."""
-        twin = NeuralSDF.from_state(self.state(), self.device_)
+        twin = NeuralSDF(self.octree.cfg, self.decoder_cfg, self.device_)
+        twin.octree = self.octree.copy()
+        twin.decoder.load_state_dict(self.decoder.state_dict())
         return twin.requires_grad_(False)
 
     def state(self) -> dict:

@@ -63,11 +63,24 @@ def _divergence(vec: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return sum(torch.autograd.grad(vec[:, i].sum(), x, create_graph=True)[0][:, i] for i in range(3))
 
 
+def stencil_points(x: torch.Tensor, h: float) -> torch.Tensor:
+    """(7N,3) the 7-point stencils {x, x + h e_i, x - h e_i} of x (N,3), in that block order."""
+    offsets = torch.cat([torch.zeros(1, 3), AXES * h, -AXES * h]).to(x)  # (7,3)
+    return (x.detach()[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
+
+
+def fd_laplacian(values: torch.Tensor, h: float) -> torch.Tensor:
+    """(N,) central-difference Laplacian from values (7N,) at :func:`stencil_points`."""
+    v = values.reshape(7, -1)
+    return (v[1:4] + v[4:7] - 2.0 * v[0]).sum(dim=0) / (h * h)
+
+
 def biharmonic(field: Field, x: torch.Tensor, mode: str = "hybrid", h: float = 0.05) -> torch.Tensor:
     """lap^2 u (N,) in 1/m^3 at x (N,3); differentiable w.r.t. the field's parameters.
 
     ``hybrid``: lap u by autograd on the 7-point stencil {x, x +- h e_i}, then its finite-difference
-    Laplacian. ``autograd``: the Laplacian of lap u by autograd (fourth order).
+    Laplacian. ``autograd``: the Laplacian of lap u by autograd (fourth order). (The trainer takes
+    lap u of its neural field by forward mode instead, the same values: ``NeuralSDF.derivatives``.)
     """
     if mode == "autograd":
         xg = x.detach().requires_grad_(True)
@@ -75,18 +88,13 @@ def biharmonic(field: Field, x: torch.Tensor, mode: str = "hybrid", h: float = 0
         return _divergence(gradient(lap, xg), xg)
     if mode != "hybrid":
         raise ValueError(f"unknown biharmonic mode {mode!r} (hybrid or autograd)")
-    offsets = torch.cat([torch.zeros(1, 3), AXES * h, -AXES * h]).to(x)  # (7,3)
-    stencil = (x.detach()[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
-    _, lap = laplacian(field, stencil)
-    lap = lap.reshape(7, -1)
-    return (lap[1:4] + lap[4:7] - 2.0 * lap[0]).sum(dim=0) / (h * h)
+    _, lap = laplacian(field, stencil_points(x, h))
+    return fd_laplacian(lap, h)
 
 
 def stencil_inside(inside: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, h: float) -> torch.Tensor:
     """(N,) bool: every point of x's 7-point stencil (step h) lies in the mapped region."""
-    offsets = torch.cat([torch.zeros(1, 3), AXES * h, -AXES * h]).to(x)
-    pts = (x.detach()[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
-    return inside(pts).reshape(7, -1).all(dim=0)
+    return inside(stencil_points(x, h)).reshape(7, -1).all(dim=0)
 
 
 def stencil_in_one_cell(x: torch.Tensor, cell: float, h: float) -> torch.Tensor:

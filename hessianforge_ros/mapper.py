@@ -1,13 +1,23 @@
-"""The ROS-free mapping pipeline: odometry -> incremental SDF training -> meshing -> refinement.
+"""The ROS-free mapping pipeline: odometry -> ingestion -> SDF training -> meshing -> refinement.
 
-The node and the offline ``map`` tool both drive a ``Mapper``; the node only adds threads, timers,
-topics and services. ``register`` is cheap (odometry) and runs on every scan; ``integrate`` is the
-expensive training and may run in another thread; meshing works on a frozen snapshot of the field,
-so it never blocks training for long.
+The node and the offline ``map`` tool both drive a ``Mapper``, and nothing else of the engine:
+
+* ``register`` poses a scan (KISS-ICP, or a given pose), on every scan;
+* ``ingest`` adds a posed scan to the map (allocation, seen-free marks, normals, samples into the
+  replay buffer); ``prepare`` / ``apply`` are its two halves. Registration and ``prepare`` are the
+  ``front`` (``front_end.FrontEnd``), free of the field: the node runs them in a process of its
+  own (``workers.FrontEndProcess``) and hands the results to ``record_pose`` and ``apply``;
+* ``train`` runs optimiser steps on the replay buffer, ``consolidate`` the final ones;
+* ``local_mesh`` / ``full_mesh`` mesh a frozen snapshot of the field, so meshing never blocks
+  training for long; ``save_*`` / ``from_checkpoint`` write and read files.
+
+The offline path (``process``) ingests each scan and then runs ``trainer.steps_per_scan`` steps; the
+node ingests every scan as it comes and trains continuously on a time budget.
 """
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -19,55 +29,122 @@ from .config import MapperConfig, config_from_flat, to_flat
 from .datasets.kitti import write_poses_kitti
 from .device import pick_device
 from .field import NeuralSDF
+from .front_end import FrontEnd
+from .ingest import ScanUpdate
 from .mesher import Mesher
-from .odometry import Odometry
 from .refine import refine_mesh
+from .sampling import SURFACE
 from .trainer import Trainer
 
 
-def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a (4,4) pose to (N,3) points."""
-    return points @ pose[:3, :3].T + pose[:3, 3]
-
-
 class Mapper:
-    def __init__(self, cfg: MapperConfig, use_odometry: bool = True, field: NeuralSDF | None = None):
+    def __init__(self, cfg: MapperConfig, use_odometry: bool = True, field: NeuralSDF | None = None,
+                 front=None):
+        """``front``: the scan side (``FrontEnd``-like: ``state``, ``load_state``, ``resume_at``,
+        ``memory_bytes``); default a ``FrontEnd`` in this process, with KISS-ICP if ``use_odometry``."""
         self.cfg = cfg
         self.trainer = Trainer(cfg, field)
+        self.front = front if front is not None else FrontEnd(cfg, use_odometry)
         self.mesher = Mesher(cfg.mesher)
-        self.odometry = Odometry(cfg.odometry) if use_odometry else None
         self.poses: list[tuple[float, np.ndarray]] = []  # (stamp s, T_world_lidar)
         self._mesh_lock = threading.Lock()
+
+    @property
+    def lock(self) -> threading.RLock:
+        """Held by every change of the field and buffer (training steps, ``apply``, snapshots)."""
+        return self.trainer.lock
+
+    @property
+    def device(self) -> torch.device:
+        return self.trainer.device
 
     # ------------------------------------------------------------------ per scan
     def register(self, points: np.ndarray, times: np.ndarray | None = None, stamp: float = 0.0,
                  pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Pose a scan: KISS-ICP unless a known ``pose`` (4,4) T_world_lidar is given.
+        """Pose a scan (``FrontEnd.register``) and record the pose. Returns the pose (4,4) and the
+        scan's points in the world frame (M,3)."""
+        pose_time, pose, world = self.front.register(points, times, stamp, pose)
+        self.record_pose(pose_time, pose)
+        return pose, world
 
-        Args: points (N,3) sensor frame (m); times (N,) per-point s relative to stamp, or None;
-        stamp (s). A given pose refers to the stamp; an odometry pose to the time KISS-ICP deskewed
-        to (the end of the sweep), which is what ``poses`` records.
-        Returns: pose (4,4) and the scan's (deskewed) points in the world frame (M,3).
-        """
-        pose_time = float(stamp)
-        if pose is None:
-            if self.odometry is None:
-                raise ValueError("this mapper has no odometry: give each scan a pose")
-            pose, points, offset = self.odometry.register(points, times)
-            pose_time += offset
-        pose = np.asarray(pose, dtype=np.float64)
-        self.poses.append((pose_time, pose))
-        return pose, transform(pose, np.asarray(points, dtype=np.float64)).astype(np.float32)
+    def record_pose(self, pose_time: float, pose: np.ndarray) -> None:
+        """Add a scan's pose (T_world_lidar (4,4) at ``pose_time`` s) to the trajectory."""
+        self.poses.append((float(pose_time), np.asarray(pose, dtype=np.float64)))
+
+    def prepare(self, world_points: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:
+        """The first half of ``ingest``: everything computed from the scan, without the lock."""
+        return self.front.prepare(world_points, origin, share)
+
+    def apply(self, update: ScanUpdate) -> int:
+        """The second half of ``ingest``: allocate the update's leaves, mark those seen free, count
+        the surface samples in their leaves and queue the samples inside the map for training
+        (under the lock). Returns the samples that joined the replay buffer."""
+        started = time.perf_counter()
+        octree = self.trainer.field.octree
+        device = octree.device_
+        samples = update.samples.to(device)
+        with self.lock:
+            octree.allocate_leaves(torch.from_numpy(update.leaves).to(device), unique=True)
+            octree.add_seen_leaves(torch.from_numpy(update.seen).to(device), unique=True)
+            samples = samples.select(octree.add_support(samples.points, samples.kind == SURFACE))
+            self.trainer.replay.add(samples)
+            self.trainer.scan_added(len(samples))
+        update.seconds["apply"] = time.perf_counter() - started
+        return len(samples)
+
+    def ingest(self, world_points: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:
+        """Add a posed scan (world points (N,3), sensor origin (3,)) to the map; ``share`` of its
+        rays (thinning). Returns the update, with its stage times."""
+        update = self.prepare(world_points, origin, share)
+        self.apply(update)
+        return update
+
+    def train(self, steps: int) -> dict[str, float]:
+        """``steps`` optimiser steps on the replay buffer; the last step's losses."""
+        return self.trainer.train(steps)
+
+    def step(self) -> dict[str, float]:
+        """One optimiser step (empty when there is nothing to train on)."""
+        return self.trainer.step()
+
+    def consolidate(self, steps: int | None = None, progress=None) -> dict[str, float]:
+        """Final steps over the whole map at a decaying learning rate (``Trainer.consolidate``)."""
+        return self.trainer.consolidate(steps, progress)
 
     def integrate(self, world_points: np.ndarray, origin: np.ndarray, steps: int | None = None) -> dict:
-        """Train on one posed scan (world points (N,3), sensor origin (3,)); returns the last losses."""
-        return self.trainer.train_scan(world_points, origin, steps)
+        """Ingest one posed scan, then ``steps`` (default trainer.steps_per_scan) optimiser steps;
+        returns the last losses (the offline schedule)."""
+        self.ingest(world_points, origin)
+        return self.train(self.cfg.trainer.steps_per_scan if steps is None else steps)
 
     def process(self, points, times=None, stamp: float = 0.0, pose=None, steps: int | None = None):
         """register + integrate in one call (the offline path). Returns the pose."""
         pose, world = self.register(points, times, stamp, pose)
         self.integrate(world, pose[:3, 3], steps)
         return pose
+
+    # ------------------------------------------------------------------ state
+    @property
+    def stats(self):
+        """Training statistics (``trainer.TrainStats``: scans, steps, seconds, last losses)."""
+        return self.trainer.stats
+
+    def memory(self) -> dict[str, int]:
+        """Bytes held per part: octree, Adam's moments, replay buffer, hit map, mesh cache, poses."""
+        with self.lock:
+            parts = self.trainer.memory_bytes()
+        parts["hit_map"] = self.front.memory_bytes()
+        parts["mesh_cache"] = self.mesher.memory_bytes()
+        parts["poses"] = len(self.poses) * (16 + 1) * 8
+        return parts
+
+    def has_map(self) -> bool:
+        """Whether anything was ingested (now or in the checkpoint this map continues)."""
+        return self.trainer.field.octree.num_leaves() > 0
+
+    def resume_pose(self) -> np.ndarray | None:
+        """The last pose (4,4), where a continued map's odometry starts; None before any scan."""
+        return self.poses[-1][1].copy() if self.poses else None
 
     # ------------------------------------------------------------------ meshes
     def refine(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -102,20 +179,22 @@ class Mapper:
         write_poses_kitti(path, np.stack([p for _, p in self.poses]) if self.poses else np.zeros((0, 4, 4)))
 
     def save_checkpoint(self, path: str | Path) -> None:
-        """Octree, decoder, training state (replay buffer, Adam's moments, generators, hit map),
-        poses and settings, for continuing later as if never stopped (torch.save)."""
-        with self.trainer.lock:
+        """Octree, decoder, training state (replay buffer, Adam's moments, generators), ingestion
+        state (generator, hit map with its normals), poses and settings, for continuing later as
+        if never stopped (torch.save)."""
+        with self.lock:
             state = {"config": to_flat(self.cfg), "field": self.trainer.field.state(),
-                     "trainer": self.trainer.state(),
+                     "trainer": self.trainer.state(), "ingest": self.front.state(),
                      "poses": [(s, p.tolist()) for s, p in self.poses]}
         with atomic.atomic_path(path) as tmp:
             torch.save(state, tmp)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, cfg: MapperConfig | None = None,
-                        use_odometry: bool = True) -> "Mapper":
+                        use_odometry: bool = True, front=None) -> "Mapper":
         """Continue from a checkpoint. Octree and decoder sizes come from the checkpoint; odometry
-        restarts at the last saved pose (the robot is assumed to resume where mapping stopped)."""
+        restarts at the last saved pose (the robot is assumed to resume where mapping stopped).
+        ``front`` as for ``Mapper``."""
         try:
             state = torch.load(path, map_location="cpu", weights_only=False)
             saved = config_from_flat(state["config"])
@@ -124,12 +203,16 @@ class Mapper:
         cfg = cfg or saved
         cfg.octree, cfg.decoder = saved.octree, saved.decoder
         field = NeuralSDF.from_state(state["field"], pick_device(cfg.trainer.device))
-        mapper = cls(cfg, use_odometry, field)
-        if "trainer" in state:
-            mapper.trainer.load_state(state["trainer"])
+        mapper = cls(cfg, use_odometry, field, front)
+        trainer_state = state.get("trainer")
+        if trainer_state is not None:
+            mapper.trainer.load_state(trainer_state)
         else:  # saved before the training state was: Adam starts afresh, the hit map empty
             mapper.trainer.replay.load_state(state["replay"])
+        # maps saved before ingestion had a state of its own kept the hit map with the trainer's
+        ingest = state.get("ingest") or {"hit_map": (trainer_state or {}).get("hit_map")}
+        mapper.front.load_state(ingest)
         mapper.poses = [(s, np.array(p)) for s, p in state["poses"]]
-        if mapper.odometry is not None and mapper.poses:
-            mapper.odometry.icp.last_pose = mapper.poses[-1][1].copy()
+        if mapper.poses:
+            mapper.front.resume_at(mapper.poses[-1][1])
         return mapper

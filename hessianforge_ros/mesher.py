@@ -38,6 +38,10 @@ class Mesher:
         self.block_size = self.cells * self.res
         self.cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
+    def memory_bytes(self) -> int:
+        """Bytes of the cached block meshes."""
+        return sum(v.nbytes + f.nbytes for v, f in self.cache.values())
+
     # ------------------------------------------------------------------ blocks
     def blocks(self, field: NeuralSDF, lo=None, hi=None) -> np.ndarray:
         """(K,3) int block coordinates overlapping allocated leaves, optionally inside the box [lo, hi] (m)."""

@@ -7,24 +7,43 @@ vector of size H; corners are shared by neighbouring nodes of the same level.
 
 Per level, the hash table is a sorted tensor of corner Morton codes with the row of each corner in a
 growing feature matrix; a lookup is one vectorised ``searchsorted``. The finest level also keeps the
-sorted codes of its allocated nodes: a query point is *inside* the map when its leaf node is allocated
-(then its enclosing coarser nodes are too, and all their corners exist). Each leaf also counts the
+sorted codes of its allocated nodes (leaves): a query point is *inside* the map when its leaf is
+allocated (then its enclosing coarser nodes are too, and all their corners exist). Every leaf has
+an id (allocation order) and, under that id, the feature rows of its nodes' corners at every level,
+so that a query is one ``searchsorted`` over the leaves and one gather. Each leaf also counts the
 training samples that fell in it (its *support*): leaves are allocated wherever a scan measured
 surface, but the field is only fitted where samples were drawn, and the mesher uses the count to
 keep surface where there was data. A second set of leaf codes, not tied to allocation, holds every
 leaf that the last stretch of some ray crossed before its hit (*seen free*): the mesher keeps a zero
 crossing only where its free side was seen.
+
+Tables grow by merging sorted runs (linear in the table size) and arrays by doubling, so adding a
+scan costs time in proportion to what it adds and to one pass over the tables, never a re-sort.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
 import torch
 from torch import nn
 
 from . import morton
 from .config import OctreeConfig
+from .jets import Jet
 
 # The 8 corner offsets of a node, in (x, y, z) bit order: corner c has offset ((c>>0)&1, (c>>1)&1, (c>>2)&1).
 CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
+
+
+def _grow(array: torch.Tensor, size: int) -> torch.Tensor:
+    """``array`` (C, ...) with at least ``size`` rows: itself, or a copy of doubled capacity."""
+    if size <= array.shape[0]:
+        return array
+    grown = torch.zeros((max(2 * array.shape[0], size, 1024), *array.shape[1:]), dtype=array.dtype,
+                        device=array.device)
+    grown[: array.shape[0]] = array
+    return grown
 
 
 class SortedKeys:
@@ -57,20 +76,45 @@ class SortedKeys:
         pos, found = self.locate(query)
         self.values.index_add_(0, pos[found], torch.ones_like(pos[found]))
 
-    def missing(self, candidates: torch.Tensor) -> torch.Tensor:
-        """Unique candidates not yet in the set, sorted."""
-        candidates = torch.unique(candidates)
+    def missing(self, candidates: torch.Tensor, unique: bool = False) -> torch.Tensor:
+        """The candidates not yet in the set, sorted and without repeats (``unique``: the
+        candidates are sorted and distinct already)."""
+        if not unique:
+            candidates = morton.unique(candidates)
         return candidates[~self.find(candidates)[1]]
 
     def insert(self, new_keys: torch.Tensor, new_values: torch.Tensor) -> None:
-        """Add keys known to be absent (see ``missing``)."""
-        keys = torch.cat([self.keys, new_keys])
-        order = torch.argsort(keys)
-        self.keys = keys[order]
-        self.values = torch.cat([self.values, new_values])[order]
+        """Add keys known to be absent (see ``missing``), sorted, with their values."""
+        n, m = len(self), int(new_keys.numel())
+        if m == 0:
+            return
+        if new_keys.device.type == "cpu":  # numpy's insert: a merge of 5k into 150k in 0.5 ms, not 1.3
+            pos = np.searchsorted(self.keys.numpy(), new_keys.numpy())
+            self.keys = torch.from_numpy(np.insert(self.keys.numpy(), pos, new_keys.numpy()))
+            self.values = torch.from_numpy(np.insert(self.values.numpy(), pos, new_values.numpy()))
+            return
+        # new key j lands after the j new keys before it and the old keys below it
+        at = torch.searchsorted(self.keys, new_keys) + torch.arange(m, device=new_keys.device)
+        old = torch.ones(n + m, dtype=torch.bool, device=new_keys.device)
+        old[at] = False
+        keys = torch.empty(n + m, dtype=torch.int64, device=new_keys.device)
+        values = torch.empty_like(keys)
+        keys[at], values[at] = new_keys, new_values
+        keys[old], values[old] = self.keys, self.values
+        self.keys, self.values = keys, values
 
     def nbytes(self) -> int:
         return self.keys.numel() * 8 + self.values.numel() * 8
+
+
+@dataclass
+class Lookup:
+    """Where query points (N,3) fall: ``rows`` (N,L,8) feature rows of their nodes' corners at
+    each level, ``frac`` (N,L,3) their position inside those nodes in [0,1), ``inside`` (N,) bool.
+    Rows of points outside the map are 0 (any row): callers must use ``inside``."""
+    rows: torch.Tensor
+    frac: torch.Tensor
+    inside: torch.Tensor
 
 
 class FeatureOctree(nn.Module):
@@ -87,8 +131,11 @@ class FeatureOctree(nn.Module):
         self.levels = int(cfg.levels)
         self.dim = int(cfg.feature_dim)
         self.corners = [SortedKeys(self.device_) for _ in range(self.levels)]
-        self.leaves = SortedKeys(self.device_)
+        self.leaves = SortedKeys(self.device_)  # values: leaf ids
         self.seen = SortedKeys(self.device_)  # leaves seen free, allocated or not (values unused)
+        # per leaf id, doubling capacity: training samples counted, corner rows (L,8) at each level
+        self._support = torch.zeros(0, dtype=torch.int64, device=self.device_)
+        self._leaf_rows = torch.zeros(0, self.levels, 8, dtype=torch.int32, device=self.device_)
         self.counts = [0] * self.levels
         # Feature rows grow by doubling; rows at and beyond counts[n] are unused and never get gradients.
         self.features = nn.ParameterList(
@@ -111,88 +158,155 @@ class FeatureOctree(nn.Module):
         base = torch.floor(g)
         return base.to(torch.int64), g - base
 
-    def _distinct_leaves(self, points: torch.Tensor) -> torch.Tensor:
-        """(N,3) metres -> (M,3) int64 leaf coordinates of the points, a point in the same leaf as
-        the one before it skipped: points in a row along a ray mostly share a leaf, and the Morton
-        encoding that follows is the costly part."""
-        ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
-        step = torch.ones(ijk.shape[0], dtype=torch.bool, device=ijk.device)
-        step[1:] = (ijk[1:] != ijk[:-1]).any(dim=1)
-        return ijk[step]
-
-    def _leaf_codes(self, points: torch.Tensor) -> torch.Tensor:
+    def leaf_codes(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) metres -> (N,) Morton codes of the leaves holding them (float32, as allocated)."""
         leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
         return morton.encode(leaf_ijk)
 
     # ------------------------------------------------------------------ allocation
-    def allocate(self, points: torch.Tensor) -> dict[int, tuple[torch.Parameter, torch.Parameter]]:
-        """Allocate every node (at every level) containing one of ``points`` (N,3).
+    def allocate(self, points: torch.Tensor) -> None:
+        """Allocate every node (at every level) containing one of ``points`` (N,3)."""
+        self.allocate_leaves(self.leaf_codes(points))
 
-        Returns ``{level: (old_parameter, new_parameter)}`` for the levels whose feature matrix was
-        replaced by a larger one, so an optimiser can carry its state over (see ``trainer``).
-        """
-        replaced = {}
-        new_leaves = self.leaves.missing(morton.encode(self._distinct_leaves(points)))
-        if new_leaves.numel() == 0:
-            return replaced
-        self.leaves.insert(new_leaves, torch.zeros_like(new_leaves))
+    def allocate_leaves(self, codes: torch.Tensor, unique: bool = False) -> None:
+        """Allocate the leaves of Morton ``codes`` (M,) and their nodes at every level (``unique``:
+        the codes are sorted and distinct already). A feature matrix that runs out of rows is
+        replaced by one of twice the capacity (optimisers follow: ``row_adam``)."""
+        new_leaves = self.leaves.missing(codes.to(self.device_), unique)
+        m = int(new_leaves.numel())
+        if m == 0:
+            return
+        first_id = len(self.leaves)
+        self.leaves.insert(new_leaves, torch.arange(first_id, first_id + m, device=self.device_))
+        self._support = _grow(self._support, first_id + m)
+        self._leaf_rows = _grow(self._leaf_rows, first_id + m)
         # an allocated leaf has its nodes and their corners at every level: only new leaves add any
         leaf_ijk = morton.decode(new_leaves)
+        offsets = CORNERS.to(self.device_)
         for level in range(self.levels):
-            ijk = leaf_ijk >> level  # floor division by 2**level, also for negative coordinates
-            nodes = morton.decode(torch.unique(morton.encode(ijk)))
-            corner_codes = morton.encode((nodes[:, None, :] + CORNERS.to(self.device_)).reshape(-1, 3))
-            new = self.corners[level].missing(corner_codes)
-            if new.numel() == 0:
-                continue
-            start = self.counts[level]
-            rows = torch.arange(start, start + new.numel(), device=self.device_)
-            self.corners[level].insert(new, rows)
-            self.counts[level] += new.numel()
-            old = self.features[level]
-            if self.counts[level] > old.shape[0]:
-                capacity = max(2 * old.shape[0], self.counts[level], 1024)
-                grown = torch.zeros(capacity, self.dim, device=self.device_)
-                grown[: old.shape[0]] = old.detach()
-                fresh = nn.Parameter(grown)
-                self.features[level] = fresh
-                replaced[level] = (old, fresh)
-            with torch.no_grad():
-                self.features[level][rows] = torch.randn(
-                    new.numel(), self.dim, device=self.device_) * self.cfg.feature_init_std
-        return replaced
+            corner_codes = morton.encode(((leaf_ijk >> level)[:, None, :] + offsets).reshape(-1, 3))
+            table = self.corners[level]
+            rows, found = table.find(corner_codes)
+            new = morton.unique(corner_codes[~found])
+            if new.numel():
+                start = self.counts[level]
+                table.insert(new, torch.arange(start, start + new.numel(), device=self.device_))
+                # the rows of the corners just made: their places among the new codes
+                rows[~found] = start + torch.searchsorted(new, corner_codes[~found])
+                self.counts[level] += new.numel()
+                old = self.features[level]
+                if self.counts[level] > old.shape[0]:
+                    self.features[level] = nn.Parameter(_grow(old.detach(), self.counts[level]))
+                with torch.no_grad():
+                    self.features[level][start:self.counts[level]] = torch.randn(
+                        new.numel(), self.dim, device=self.device_).to(old.dtype) * self.cfg.feature_init_std
+            self._leaf_rows[first_id:first_id + m, level] = rows.view(m, 8).to(torch.int32)
 
-    def add_support(self, points: torch.Tensor) -> None:
-        """Count each of ``points`` (N,3) in the support of its leaf (points outside are ignored)."""
-        self.leaves.add(self._leaf_codes(points))
+    def add_support(self, points: torch.Tensor, counted: torch.Tensor | None = None) -> torch.Tensor:
+        """Count each of ``points`` (N,3) (or those where ``counted`` (N,) bool) in the support of
+        its leaf; points outside the map are ignored. Returns (N,) bool: the point is inside."""
+        ids, found = self.leaves.find(self.leaf_codes(points))
+        take = found if counted is None else found & counted
+        self._support.index_add_(0, ids[take], torch.ones_like(ids[take]))
+        return found
 
     def add_seen(self, points: torch.Tensor) -> None:
         """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free."""
-        new = self.seen.missing(morton.encode(self._distinct_leaves(points)))
+        self.add_seen_leaves(self.leaf_codes(points))
+
+    def add_seen_leaves(self, codes: torch.Tensor, unique: bool = False) -> None:
+        """Mark the leaves of Morton ``codes`` (M,) seen free (``unique``: sorted and distinct)."""
+        new = self.seen.missing(codes.to(self.device_), unique)
         if new.numel():
             self.seen.insert(new, torch.zeros_like(new))
 
     # ------------------------------------------------------------------ queries
     def seen_free(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) bool: the point's leaf was seen free (see ``add_seen``)."""
-        return self.seen.find(self._leaf_codes(points))[1]
+        return self.seen.find(self.leaf_codes(points))[1]
 
     def support(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) int64: training samples counted in the point's leaf (0 outside the map)."""
-        return self.leaves.find(self._leaf_codes(points))[0]
+        ids, found = self.leaves.find(self.leaf_codes(points))
+        return torch.where(found, self._support[ids], torch.zeros_like(ids))
 
     def inside(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) bool: the point's leaf node is allocated."""
-        return self.leaves.find(self._leaf_codes(points))[1]
+        return self.leaves.find(self.leaf_codes(points))[1]
 
-    def _weights(self, frac: torch.Tensor) -> torch.Tensor:
-        """(N,3) position in the node -> (N,8) corner weights (trilinear, or smoothstep-eased)."""
-        if self.cfg.interpolation == "smoothstep":
-            frac = frac * frac * (3.0 - 2.0 * frac)
-        c = CORNERS.to(frac.device, frac.dtype)  # (8,3)
-        per_axis = torch.where(c.bool(), frac[:, None, :], 1.0 - frac[:, None, :])  # (N,8,3)
-        return per_axis.prod(dim=-1)
+    def locate(self, points: torch.Tensor) -> Lookup:
+        """The corner rows and in-node positions of ``points`` (N,3) at every level (no gradient)."""
+        x = points.detach().to(self.device_)
+        ids, inside = self.leaves.find(self.leaf_codes(x))
+        rows = self._leaf_rows[ids].long() if len(self.leaves) else torch.zeros(
+            x.shape[0], self.levels, 8, dtype=torch.int64, device=self.device_)
+        frac = torch.stack([self._cell(x, level)[1] for level in range(self.levels)], dim=1)
+        return Lookup(rows, frac, inside)
+
+    def corner_features(self, lookup: Lookup) -> list[torch.Tensor]:
+        """Per level, the features (N,8,H) of the looked-up corners (differentiable in them)."""
+        n = lookup.rows.shape[0]
+        return [self.features[level][lookup.rows[:, level].reshape(-1)].view(n, 8, self.dim)
+                for level in range(self.levels)]
+
+    def _axis_factors(self, frac: torch.Tensor, order: int, size: float):
+        """The 1-D interpolation factors (N,3,2) of each axis's lower and upper corner at positions
+        ``frac`` (N,3), and their first and second derivatives in metres (None above ``order``,
+        and the second None where it is zero)."""
+        t = frac[..., None]
+        lower, upper = 1.0 - t, t
+        if self.cfg.interpolation == "smoothstep":  # s(t) = 3t^2 - 2t^3: C1 across node faces
+            s = t * t * (3.0 - 2.0 * t)
+            value = torch.cat([1.0 - s, s], dim=-1)
+            slope = 6.0 * t * (1.0 - t) / size
+            d1 = torch.cat([-slope, slope], dim=-1) if order >= 1 else None
+            curve = (6.0 - 12.0 * t) / size ** 2
+            d2 = torch.cat([-curve, curve], dim=-1) if order >= 2 else None
+        else:  # trilinear: linear per axis, no second derivative
+            value = torch.cat([lower, upper], dim=-1)
+            d1 = (torch.tensor([-1.0, 1.0], dtype=frac.dtype, device=frac.device) / size).expand_as(value) \
+                if order >= 1 else None
+            d2 = None
+        return value, d1, d2
+
+    @staticmethod
+    def _corners(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Per-axis factors (N,2) each -> their products at the 8 corners (N,8), in CORNERS order
+        (x varies fastest)."""
+        return (z[:, :, None, None] * y[:, None, :, None] * x[:, None, None, :]).reshape(-1, 8)
+
+    def weights(self, frac: torch.Tensor, level: int, order: int = 0):
+        """Corner weights (N,8) of positions ``frac`` (N,3) in level-``level`` nodes and, up to
+        ``order``, their derivatives along each axis in metres: first (3,N,8), pure second
+        (3,N,8) (d^2/dx_i^2; None for trilinear weights, which have none)."""
+        value, d1, d2 = self._axis_factors(frac, order, self.node_size(level))
+        v = value.unbind(1)
+        w = self._corners(*v)
+
+        def along(d):  # the derivative along each axis: that axis's factor replaced
+            if d is None:
+                return None
+            g = d.unbind(1)
+            return torch.stack([self._corners(g[0], v[1], v[2]), self._corners(v[0], g[1], v[2]),
+                                self._corners(v[0], v[1], g[2])])
+        return w, along(d1) if order >= 1 else None, along(d2) if order >= 2 else None
+
+    def interpolate_jets(self, lookup: Lookup, corner_features: list[torch.Tensor], order: int,
+                         rows: int | None = None) -> list[Jet]:
+        """Per level, the interpolated features as a :class:`Jet` (values (N,H); derivatives along
+        x, y, z up to ``order`` for the first ``rows`` points, default all)."""
+        n = lookup.rows.shape[0]
+        m = n if rows is None else rows
+        jets = []
+        for level, feats in enumerate(corner_features):
+            w, dw, d2w = self.weights(lookup.frac[:, level], level, order)
+            value = torch.bmm(w[:, None, :], feats)[:, 0]
+            fm = feats[:m]
+            d1 = (torch.bmm(dw[:, :m].permute(1, 0, 2), fm).permute(1, 0, 2) if order >= 1 else None)
+            d2 = (torch.bmm(d2w[:, :m].permute(1, 0, 2), fm).permute(1, 0, 2)
+                  if order >= 2 and d2w is not None else None)
+            jets.append(Jet(value, d1, d2, order))
+        return jets
 
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Corner features and interpolation weights of each point at each level.
@@ -201,16 +315,14 @@ class FeatureOctree(nn.Module):
         Returns: features (N,L,8,H), weights (N,L,8), inside (N,) bool. Points outside allocated
         leaves get zero features; callers must use ``inside`` rather than trust those values.
         """
-        feats, weights = [], []
-        inside = self.inside(points)
+        lookup = self.locate(points)
+        mask = lookup.inside[:, None, None].to(points.dtype)
+        feats = [f * mask for f in self.corner_features(lookup)]
+        weights = []
         for level in range(self.levels):
-            ijk, frac = self._cell(points, level)
-            codes = morton.encode((ijk[:, None, :] + CORNERS.to(ijk.device)).reshape(-1, 3))
-            rows, found = self.corners[level].find(codes)
-            f = self.features[level][rows] * found[:, None].to(points.dtype)
-            feats.append(f.reshape(-1, 8, self.dim))
-            weights.append(self._weights(frac))
-        return torch.stack(feats, dim=1), torch.stack(weights, dim=1), inside
+            _, frac = self._cell(points, level)  # differentiable in points
+            weights.append(self.weights(frac, level)[0])
+        return torch.stack(feats, dim=1), torch.stack(weights, dim=1), lookup.inside
 
     def interpolate(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N,3) -> per-level interpolated features (N,L,H) and inside mask (N,)."""
@@ -226,16 +338,18 @@ class FeatureOctree(nn.Module):
         return len(self.leaves)
 
     def memory_bytes(self) -> int:
-        """Bytes held: feature matrices (with their spare capacity) and all hash tables."""
+        """Bytes held: feature matrices (with their spare capacity), hash tables and per-leaf arrays."""
         total = self.leaves.nbytes() + self.seen.nbytes() + sum(t.nbytes() for t in self.corners)
+        total += self._support.numel() * 8 + self._leaf_rows.numel() * 4
         return total + sum(p.numel() * p.element_size() for p in self.features)
 
     def state(self) -> dict:
-        """Plain tensors describing the octree (for checkpoints and snapshots)."""
+        """Plain tensors describing the octree (for checkpoints), leaves in code order."""
+        ids = self.leaves.values
         return {
             "cfg": self.cfg.__dict__.copy(),
             "leaves": self.leaves.keys.clone(),
-            "leaf_support": self.leaves.values.clone(),
+            "leaf_support": self._support[ids].clone(),
             "seen_leaves": self.seen.keys.clone(),
             "corner_keys": [t.keys.clone() for t in self.corners],
             "corner_rows": [t.values.clone() for t in self.corners],
@@ -245,20 +359,43 @@ class FeatureOctree(nn.Module):
     @classmethod
     def from_state(cls, state: dict, device: torch.device | str = "cpu") -> "FeatureOctree":
         tree = cls(OctreeConfig(**state["cfg"]), device)
-        tree.leaves.keys = state["leaves"].to(tree.device_)
+        keys = state["leaves"].to(tree.device_)
+        m = int(keys.numel())
+        tree.leaves.keys = keys
+        tree.leaves.values = torch.arange(m, device=tree.device_)  # ids in code order
         # maps saved before leaves counted their samples were allocated from samples only
         support = state.get("leaf_support")
-        tree.leaves.values = (support.to(tree.device_) if support is not None
-                              else torch.ones_like(tree.leaves.keys))
+        tree._support = support.to(tree.device_).clone() if support is not None else torch.ones_like(keys)
         # in maps saved before leaves were marked seen free, every allocated leaf counts as seen:
         # the mesher's free-side rule then keeps the surface it kept before
         seen = state.get("seen_leaves", state["leaves"])
         tree.seen.keys = seen.to(tree.device_)
         tree.seen.values = torch.zeros_like(tree.seen.keys)
+        leaf_ijk = morton.decode(keys)
+        tree._leaf_rows = torch.zeros(m, tree.levels, 8, dtype=torch.int32, device=tree.device_)
+        offsets = CORNERS.to(tree.device_)
         for level in range(tree.levels):
             tree.corners[level].keys = state["corner_keys"][level].to(tree.device_)
             tree.corners[level].values = state["corner_rows"][level].to(tree.device_)
             feats = state["features"][level].to(tree.device_)
             tree.features[level] = nn.Parameter(feats.clone())
             tree.counts[level] = feats.shape[0]
+            codes = morton.encode(((leaf_ijk >> level)[:, None, :] + offsets).reshape(-1, 3))
+            tree._leaf_rows[:, level] = tree.corners[level].find(codes)[0].view(m, 8).to(torch.int32)
         return tree
+
+    def copy(self) -> "FeatureOctree":
+        """An independent copy (features without gradients), cheaper than a state round trip."""
+        twin = FeatureOctree(self.cfg, self.device_)
+        for name in ("leaves", "seen"):
+            src, dst = getattr(self, name), getattr(twin, name)
+            dst.keys, dst.values = src.keys.clone(), src.values.clone()
+        for src, dst in zip(self.corners, twin.corners):
+            dst.keys, dst.values = src.keys.clone(), src.values.clone()
+        n = len(self.leaves)
+        twin._support = self._support[:n].clone()
+        twin._leaf_rows = self._leaf_rows[:n].clone()
+        twin.counts = list(self.counts)
+        for level, (p, count) in enumerate(zip(self.features, self.counts)):
+            twin.features[level] = nn.Parameter(p.detach()[:count].clone(), requires_grad=False)
+        return twin

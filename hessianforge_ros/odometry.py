@@ -20,6 +20,11 @@ class Odometry:
         self.cfg = cfg
         self.icp = KissICP(kiss)
 
+    def resume_at(self, pose: np.ndarray) -> None:
+        """Continue from ``pose`` (4,4) T_world_lidar: the next scan is matched from there (a map
+        resumed from a checkpoint; KISS-ICP's local map starts empty)."""
+        self.icp.last_pose = np.asarray(pose, dtype=np.float64).copy()
+
     def register(self, points: np.ndarray, times: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray, float]:
         """Register one scan.

@@ -1,9 +1,17 @@
-"""Incremental optimisation of the neural SDF, one posed scan at a time.
+"""Optimisation of the neural SDF on the replay buffer: one step at a time, for as long as it is run.
 
-Each scan is sampled along its rays, the octree grows to cover its surface samples, and the samples
-join a replay buffer; every optimiser step then mixes samples of the newest scan with samples
-replayed from the whole map, so old regions are not forgotten. One Adam optimiser lives across all
-scans: when the octree's feature matrices grow, their moment estimates are carried over.
+Every step draws a batch from the replay buffer: a share ``trainer.replay_fraction`` uniformly from
+everything kept, so old regions are not forgotten, the rest from the samples of the newest
+``trainer.recent_scans`` scans. Scans reach the buffer through :mod:`ingest`, which also grows the
+octree; the trainer only optimises. Decoder weights follow Adam; the octree's corner features follow
+Adam on the rows each step touches (:mod:`row_adam`), whose moments grow with the feature matrices.
+
+One step, with N batch points, M of them near the surface, S Hessian points:
+* octree lookup of the batch and of the Hessian stencil (one search over the leaves each);
+* the rows they touch gathered once; the field and its derivatives by forward mode (:mod:`jets`):
+  values for N points, gradients for M (Eikonal), Laplacians for 7S (hybrid biharmonic);
+* one first-order backward pass per term group (data, Hessian), the Hessian's share bounded;
+* clipping, then the two optimisers.
 
 Thread safety: every mutation and step holds ``lock``; ``snapshot()`` takes it briefly to copy the
 field, so a mesher thread can work on a consistent copy while training goes on.
@@ -13,22 +21,23 @@ depends on, so a restored trainer continues as this one would.
 """
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from .config import MapperConfig
 from .device import pick_device
 from .field import NeuralSDF
-from .losses import (bce_loss, eikonal_loss, gradient, hessian_energy, stencil_in_one_cell,
-                     stencil_inside)
-from .normals import HitMap, incidence_cosines
-from .replay import ReplayBuffer
-from .sampling import SURFACE, Samples, approach, pick_rays, sample_rays, surface_band, valid_rays
+from .losses import (bce_loss, eikonal_loss, fd_laplacian, hessian_energy, stencil_in_one_cell,
+                     stencil_inside, stencil_points)
+from .replay_buffer import ReplayBuffer
+from .row_adam import Gathered, RowAdam
+from .runtime import flush_denormals
+from .sampling import SURFACE, Samples
 
 
 @dataclass
@@ -50,28 +59,28 @@ class TrainStats:
         return self.steps / self.train_seconds if self.train_seconds > 0 else 0.0
 
 
-def as_tensor(a, device: torch.device) -> torch.Tensor:
-    """numpy or torch array -> float32 tensor on ``device``."""
-    t = torch.from_numpy(np.asarray(a, dtype=np.float32)) if not isinstance(a, torch.Tensor) else a
-    return t.to(device, torch.float32)
+@dataclass
+class StepGraph:
+    """One batch's weighted loss terms (keys bce, eikonal, hessian, total) and the feature rows
+    they were computed from; ``params`` lists what the terms are differentiated with respect to."""
+    terms: dict[str, torch.Tensor]
+    gathered: list[Gathered]
+    decoder_params: list[torch.nn.Parameter]
+
+    @property
+    def params(self) -> list[torch.Tensor]:
+        return self.decoder_params + [g.values for g in self.gathered]
 
 
 def spread(n: int, k: int, device=None) -> torch.Tensor:
     """Indices (min(n, k),) of k rows spread evenly over n, first and last included.
 
     The Hessian term's points are taken this way from the batch's near-surface samples, which
-    are ordered [current scan | replay]: the first k would give the term only the newest scan
+    are ordered [newest scans | replay]: the first k would give the term only the newest scan
     during online training, and the map it already holds would go unregularised."""
     if n <= k:
         return torch.arange(n, device=device)
     return torch.linspace(0, n - 1, k, device=device).round().long()
-
-
-def _grown(moment: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """``moment``'s rows on top of zeros shaped like ``like`` (a feature matrix that grew)."""
-    grown = torch.zeros_like(like)
-    grown[: moment.shape[0]] = moment
-    return grown
 
 
 class Trainer:
@@ -84,172 +93,167 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(cfg.trainer.seed)
         self.field = field_ if field_ is not None else NeuralSDF(cfg.octree, cfg.decoder, self.device)
         self.replay = ReplayBuffer(cfg.replay, self.device)
-        self.optimizer = torch.optim.Adam([
-            {"params": list(self.field.octree.features.parameters()), "weight_decay": 0.0},
-            {"params": list(self.field.decoder.parameters()),
-             "weight_decay": cfg.trainer.decoder_weight_decay},
-        ], lr=cfg.trainer.learning_rate)
-        sc = cfg.sampling
-        self.hit_map = (HitMap(sc.normal_map_voxel, sc.max_range)
-                        if sc.labels == "plane" and sc.normal_map_voxel > 0 else None)
-        self.current: Samples | None = None
+        self.optimizer = torch.optim.Adam(self.field.decoder.parameters(), lr=cfg.trainer.learning_rate,
+                                          weight_decay=cfg.trainer.decoder_weight_decay)
+        self.feature_optimizer = RowAdam(self.field.octree.levels, cfg.trainer.learning_rate)
+        self.recent: collections.deque[int] = collections.deque(maxlen=cfg.trainer.recent_scans)
         self.stats = TrainStats()
         self.lock = threading.RLock()
 
     # ------------------------------------------------------------------ data
-    def add_scan(self, points_world, origin) -> int:
-        """Sample a posed scan, grow the octree over it, queue its samples. Returns the sample count.
-
-        Args: points_world (N,3) hits in the world frame (m); origin (3,) sensor position (m).
-        """
-        pts = as_tensor(points_world, self.device)
-        org = as_tensor(origin, self.device).reshape(3)
-        sc = self.cfg.sampling
-        rays = pick_rays(pts, org, sc, self.generator)
-        incidence = None
-        if sc.labels == "plane":  # normals from the whole scan and the hit map, for the drawn rays only
-            pts_np, org_np = pts.cpu().numpy(), org.cpu().numpy()
-            support = None if self.hit_map is None else self.hit_map.points
-            incidence = as_tensor(incidence_cosines(
-                pts_np, org_np, sc.normal_neighbors, sc.min_incidence_cos, rays.cpu().numpy(),
-                support), self.device)
-            if self.hit_map is not None:  # in-range hits only (not the vehicle's own returns)
-                self.hit_map.add(pts_np[valid_rays(pts, org, sc).cpu().numpy()], org_np)
-        samples = sample_rays(pts[rays], org, sc, self.generator, incidence)
-        # the mesher's cells reach one grid step from the surface: their leaves must exist
-        band = surface_band(pts, org, sc, self.field.octree.ray_step, self.cfg.mesher.resolution)
-        surface = samples.points[samples.kind == SURFACE]
-        depth = self.cfg.mesher.free_side_depth
-        seen = approach(pts, org, sc, depth, self.field.octree.ray_step) if depth > 0 else None
-        with self.lock:
-            replaced = self.field.octree.allocate(torch.cat([band, surface]))
-            self._carry_optimizer_state(replaced)
-            self.field.octree.add_support(surface)
-            if seen is not None:
-                self.field.octree.add_seen(seen)
-            samples = samples.select(self.field.octree.inside(samples.points))
-            self.current = samples
-            self.replay.add(samples)
-            self.stats.scans += 1
-            self.stats.scan_max = {}
-        return len(samples)
-
-    def _carry_optimizer_state(self, replaced: dict) -> None:
-        """Point the optimiser at grown feature matrices, padding Adam's moments with zeros."""
-        params = self.optimizer.param_groups[0]["params"]
-        for old, new in replaced.values():
-            params[[i for i, p in enumerate(params) if p is old][0]] = new
-            state = self.optimizer.state.pop(old, None)
-            if state:
-                for key in ("exp_avg", "exp_avg_sq"):
-                    state[key] = _grown(state[key], new)
-                self.optimizer.state[new] = state
-
-    def _parameters(self) -> list[torch.nn.Parameter]:
-        return [p for group in self.optimizer.param_groups for p in group["params"]]
+    def scan_added(self, samples: int) -> None:
+        """Count a scan whose ``samples`` just joined the replay buffer (call under ``lock``)."""
+        self.recent.append(samples)
+        self.stats.scans += 1
+        self.stats.scan_max = {}
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict:
         """What besides the field a trainer needs to go on as this one would (for checkpoints):
         the replay buffer, Adam's moments (feature rows up to the octree's counts, not the spare
-        capacity), the sample generator, torch's global generator (new feature rows are drawn
-        from it; ``__init__`` seeds it) and the hit map's points. Plain tensors and arrays."""
+        capacity; then the decoder's), the batch generator, torch's global generator (new
+        feature rows are drawn from it; ``__init__`` seeds it) and the newest scans' sample
+        counts. Plain tensors and numbers."""
         with self.lock:
-            features, decoder = (group["params"] for group in self.optimizer.param_groups)
-            rows = list(self.field.octree.counts) + [None] * len(decoder)  # feature rows in use
-            adam = []
-            for p, n in zip(features + decoder, rows):
+            adam = self.feature_optimizer.state(self.field.octree.counts)
+            for p in self.field.decoder.parameters():
                 moments = self.optimizer.state.get(p)
-                adam.append({key: value[:n].clone() if key != "step" else value.clone()
-                             for key, value in moments.items()} if moments else None)
+                adam.append({key: value.clone() for key, value in moments.items()} if moments else None)
             return {"replay": self.replay.state(), "adam": adam,
                     "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
-                    "hit_map": None if self.hit_map is None else self.hit_map.points.copy()}
+                    "recent": list(self.recent)}
 
     def load_state(self, state: dict) -> None:
         """Restore what :meth:`state` saved, into a trainer built on the saved field.
 
         Raises ValueError if the optimiser's parameters do not match the saved ones.
         """
-        params = self._parameters()
-        if len(state["adam"]) != len(params):
-            raise ValueError(f"optimiser state for {len(state['adam'])} parameters, this field has {len(params)}")
+        features = list(self.field.octree.features)
+        decoder = list(self.field.decoder.parameters())
+        if len(state["adam"]) != len(features) + len(decoder):
+            raise ValueError(f"optimiser state for {len(state['adam'])} parameters, this field has "
+                             f"{len(features) + len(decoder)}")
         with self.lock:
             self.replay.load_state(state["replay"])
-            for p, saved in zip(params, state["adam"]):
+            self.feature_optimizer.load_state(state["adam"][: len(features)], features)
+            for p, saved in zip(decoder, state["adam"][len(features):]):
                 if not saved:
                     continue
-                moments = {"step": saved["step"].clone()}
-                for key in ("exp_avg", "exp_avg_sq"):
-                    value = saved[key].to(p.device)
-                    if value.shape[0] > p.shape[0] or value.shape[1:] != p.shape[1:]:
-                        raise ValueError(f"saved {key} of shape {tuple(value.shape)} does not fit a "
-                                         f"parameter of shape {tuple(p.shape)}")
-                    moments[key] = _grown(value, p)
-                self.optimizer.state[p] = moments
+                if saved["exp_avg"].shape != p.shape:
+                    raise ValueError(f"saved exp_avg of shape {tuple(saved['exp_avg'].shape)} does not "
+                                     f"fit a parameter of shape {tuple(p.shape)}")
+                self.optimizer.state[p] = {key: value.clone().to(p.device) if key != "step" else value.clone()
+                                           for key, value in saved.items()}
             self.generator.set_state(state["generator"])
             torch.set_rng_state(state["torch_rng"])
-            if self.hit_map is not None and state["hit_map"] is not None:
-                self.hit_map.load(state["hit_map"])
+            self.recent.clear()
+            self.recent.extend(state.get("recent", []))
 
     # ------------------------------------------------------------------ optimisation
     def _batch(self, replay_only: bool = False) -> Samples:
+        """A batch of the newest scans' samples then samples of the whole buffer."""
         b = self.cfg.trainer.batch_size
-        cur = self.current
-        if cur is None or len(cur) == 0:  # restored from a checkpoint, no scan since
+        window = sum(self.recent)
+        if window == 0:  # restored from a checkpoint, no scan since
             return self.replay.draw(b, self.generator)
         share = 1.0 if replay_only else self.cfg.trainer.replay_fraction
-        n_replay = int(round(b * share)) if len(self.replay) else 0
-        idx = torch.randint(len(cur), (b - n_replay,), generator=self.generator).to(self.device)
-        return Samples.cat([cur.select(idx), self.replay.draw(n_replay, self.generator)])
+        n_replay = int(round(b * share))
+        return Samples.cat([self.replay.draw(b - n_replay, self.generator, recent=window),
+                            self.replay.draw(n_replay, self.generator)])
 
-    def losses(self, batch: Samples) -> dict[str, torch.Tensor]:
-        """The weighted loss terms of one batch (keys bce, eikonal, hessian, total)."""
+    def forward(self, batch: Samples) -> StepGraph:
+        """The weighted loss terms of one batch, on gathered copies of the feature rows it uses."""
         lc = self.cfg.loss
-        need_grad = lc.eikonal_weight > 0
-        x = batch.points.detach().requires_grad_(need_grad)
-        sdf, inside = self.field(x)
-        terms = {"bce": lc.bce_weight * bce_loss(sdf[inside], batch.labels[inside], lc.sigmoid_scale)}
-        near = inside & (batch.labels.abs() < lc.eikonal_band)
-        if need_grad and near.any():
-            terms["eikonal"] = lc.eikonal_weight * eikonal_loss(gradient(sdf, x)[near])
-        if lc.hessian_mode != "off" and lc.hessian_weight > 0:
-            xs = batch.points[near & (batch.kind == SURFACE)]
-            if lc.fd_within_cell:
-                xs = xs[stencil_in_one_cell(xs, self.field.octree.leaf_size, lc.fd_step)]
-            else:
-                xs = xs[stencil_inside(self.field.octree.inside, xs, lc.fd_step)]
+        octree = self.field.octree
+        lookup = octree.locate(batch.points)
+        near = lookup.inside & (batch.labels.abs() < lc.eikonal_band)
+        eikonal = lc.eikonal_weight > 0
+        # the Eikonal rows first: up to eikonal_samples near-surface rows spread over the batch
+        # ([newest | replay], as the Hessian's points), then the rest, each part in batch order
+        near_rows = torch.nonzero(near).squeeze(1)
+        picked = near_rows[spread(near_rows.numel(), lc.eikonal_samples, near_rows.device)]
+        rest = torch.ones_like(near)
+        rest[picked] = False
+        order = torch.cat([picked, torch.nonzero(rest).squeeze(1)])
+        m = int(picked.numel())
+        lookup = type(lookup)(lookup.rows[order], lookup.frac[order], lookup.inside[order])
+        labels = batch.labels[order]
+
+        hessian = lc.hessian_mode != "off" and lc.hessian_weight > 0
+        surface_near = near_rows[batch.kind[near_rows] == SURFACE]  # in batch order
+        xs = batch.points[surface_near] if hessian else batch.points[:0]
+        if hessian:
+            keep = (stencil_in_one_cell(xs, octree.leaf_size, lc.fd_step) if lc.fd_within_cell
+                    else stencil_inside(octree.inside, xs, lc.fd_step))
+            xs = xs[keep]
             xs = xs[spread(xs.shape[0], lc.hessian_samples, xs.device)]
-            if xs.shape[0]:
-                terms["hessian"] = lc.hessian_weight * hessian_energy(
-                    self.field.sdf, xs, lc.hessian_mode, lc.fd_step)
+        hessian = hessian and xs.shape[0] > 0
+        xh = stencil_points(xs, lc.fd_step) if lc.hessian_mode == "hybrid" else xs
+        lookup_h = octree.locate(xh)
+
+        n, nh = order.numel(), xh.shape[0]
+        gathered, feats, feats_h = [], [], []
+        for level in range(octree.levels):
+            rows = torch.cat([lookup.rows[:, level].reshape(-1), lookup_h.rows[:, level].reshape(-1)])
+            g = RowAdam.gather(octree.features[level], rows)
+            # two gathers, not one split: the data and Hessian graphs stay apart for their
+            # separate backward passes
+            feats.append(g.values[g.inverse[: n * 8]].view(n, 8, octree.dim))
+            feats_h.append(g.values[g.inverse[n * 8:]].view(nh, 8, octree.dim))
+            gathered.append(g)
+
+        sdf, grad, _ = self.field.derivatives(lookup, feats, order=1 if eikonal else 0, rows=m)
+        inside = lookup.inside
+        terms = {"bce": lc.bce_weight * bce_loss(sdf[inside], labels[inside], lc.sigmoid_scale)}
+        if eikonal and m:
+            terms["eikonal"] = lc.eikonal_weight * eikonal_loss(grad)
+        if hessian:
+            if lc.hessian_mode == "hybrid":
+                _, _, lap = self.field.derivatives(lookup_h, feats_h, order=2)
+                energy = (fd_laplacian(lap, lc.fd_step) ** 2).mean()
+            else:  # reference: the fourth derivatives by nested reverse-mode autograd
+                energy = hessian_energy(lambda x: self.field.evaluate(x, lookup_h, feats_h), xs,
+                                        "autograd", lc.fd_step)
+            terms["hessian"] = lc.hessian_weight * energy
         terms["total"] = sum(terms.values())
-        return terms
+        return StepGraph(terms, gathered, list(self.field.decoder.parameters()))
 
     def step(self, replay_only: bool = False) -> dict[str, float]:
-        """One optimiser step on a mixed batch (or one drawn from the replay buffer alone);
-        returns the loss terms as floats."""
+        """One optimiser step on a batch of the newest scans and the buffer (or the buffer alone);
+        returns the loss terms as floats (empty when there is nothing to train on)."""
+        flush_denormals()
         with self.lock:
-            if (self.current is None or len(self.current) == 0) and len(self.replay) == 0:
+            if len(self.replay) == 0:
                 return {}
             t0 = time.perf_counter()
-            terms = self.losses(self._batch(replay_only))
-            self.optimizer.zero_grad(set_to_none=True)
-            self._backward(terms)
-            if self.cfg.trainer.max_grad_norm > 0:
-                # Adam is scale-free: one spike of 1e10 would move every weight by ~3 lr and
-                # swamp its second moments for ~1000 steps; clipping bounds the spike's weight
-                self.stats.last_grad_norm = float(torch.nn.utils.clip_grad_norm_(
-                    self._parameters(), self.cfg.trainer.max_grad_norm))
+            graph = self.forward(self._batch(replay_only))
+            grads = self._clipped(self._gradients(graph))
+            k = len(graph.decoder_params)
+            for p, g in zip(graph.decoder_params, grads[:k]):
+                p.grad = g
             self.optimizer.step()
+            self.feature_optimizer.step(list(self.field.octree.features), graph.gathered, grads[k:])
             self.stats.steps += 1
             self.stats.train_seconds += time.perf_counter() - t0
-            self.stats.last_losses = {k: float(v.detach()) for k, v in terms.items()}
+            self.stats.last_losses = {k: float(v.detach()) for k, v in graph.terms.items()}
             self.stats.record(self.stats.last_losses)
             return self.stats.last_losses
 
-    def _backward(self, terms: dict[str, torch.Tensor]) -> None:
-        """Gradients of the total loss into .grad, the Hessian term's share bounded.
+    def _clipped(self, grads: list[torch.Tensor | None]) -> list[torch.Tensor | None]:
+        """``grads`` scaled to a total norm of at most ``trainer.max_grad_norm`` (0: as they are);
+        the norm before clipping goes to ``stats.last_grad_norm``.
+
+        Adam is scale-free: one spike of 1e10 would move every weight by ~3 lr and swamp its
+        second moments for ~1000 steps; clipping bounds the spike's weight."""
+        self.stats.last_grad_norm = float(torch.nn.utils.get_total_norm([g for g in grads if g is not None]))
+        limit = self.cfg.trainer.max_grad_norm
+        if limit <= 0 or self.stats.last_grad_norm <= limit:
+            return grads
+        factor = limit / (self.stats.last_grad_norm + 1e-6)
+        return [None if g is None else g * factor for g in grads]
+
+    def _gradients(self, graph: StepGraph) -> list[torch.Tensor | None]:
+        """Gradients of the total loss for ``graph.params``, the Hessian term's share bounded.
 
         The biharmonic residual reaches the decoder's weights through fourth derivatives; its
         gradient there is a fifth to a third of the data terms' in steady state, and Adam follows
@@ -257,14 +261,13 @@ class Trainer:
         gradient (measured: BCE 0.53 -> 1e3 within two scans). Scaling the term's gradient to at
         most ``trainer.hessian_grad_ratio`` times the data terms' norm stopped that runaway. It
         bounds the term's norm, not Adam's per-coordinate steps, so weaker episodes still occur
-        on long runs (README, known limits).
+        on long runs (docs, known limits).
         """
+        terms, params = graph.terms, graph.params
         ratio = self.cfg.trainer.hessian_grad_ratio
         if "hessian" not in terms or ratio <= 0:
-            terms["total"].backward()
             self.stats.hessian_grad_scale = 1.0
-            return
-        params = self._parameters()
+            return list(torch.autograd.grad(terms["total"], params, allow_unused=True))
         data = sum(v for k, v in terms.items() if k not in ("hessian", "total"))
         g_data = torch.autograd.grad(data, params, allow_unused=True)
         g_hess = torch.autograd.grad(terms["hessian"], params, allow_unused=True)
@@ -272,30 +275,31 @@ class Trainer:
                           for grads in (g_data, g_hess))
         scale = float(torch.clamp(ratio * n_data / (n_hess + 1e-30), max=1.0))
         self.stats.hessian_grad_scale = scale
-        for p, gd, gh in zip(params, g_data, g_hess):
-            if gd is None and gh is None:
-                continue
-            g = torch.zeros_like(p) if gd is None else gd
-            p.grad = g if gh is None else g + scale * gh
+        return [gd if gh is None else (scale * gh if gd is None else gd + scale * gh)
+                for gd, gh in zip(g_data, g_hess)]
 
-    def train_scan(self, points_world, origin, steps: int | None = None) -> dict[str, float]:
-        """add_scan, then ``steps`` (default: trainer.steps_per_scan) optimiser steps."""
-        self.add_scan(points_world, origin)
-        losses = {}
-        for _ in range(self.cfg.trainer.steps_per_scan if steps is None else steps):
-            losses = self.step()
+    def train(self, steps: int) -> dict[str, float]:
+        """``steps`` optimiser steps; the last step's losses."""
+        losses: dict[str, float] = {}
+        for _ in range(steps):
+            losses = self.step() or losses
         return losses
 
-    def consolidate(self, steps: int | None = None, progress=None) -> dict[str, float]:
-        """Final steps over the whole map once the scans are in (offline mapping).
+    def set_learning_rate(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.feature_optimizer.lr = lr
 
-        While scans arrive, Adam runs at a constant learning rate and half of every batch comes from
-        the newest scan, so the field keeps a step-to-step jitter and is tuned to the last place
-        seen. These ``steps`` (default: trainer.final_steps) draw batches from the replay buffer
-        alone and decay the learning rate by a cosine to ``final_lr_factor`` of its value, which
-        averages that jitter out; the learning rate is restored afterwards, so mapping can go on.
-        ``progress``, if given, wraps the step range (e.g. tqdm). ``stats.scan_max`` then holds
-        the final steps' maxima, as it holds a scan's. Returns the last step's losses.
+    def consolidate(self, steps: int | None = None, progress=None) -> dict[str, float]:
+        """Final steps over the whole map once the scans are in (offline mapping, node shutdown).
+
+        While scans arrive, Adam runs at a constant learning rate and part of every batch comes
+        from the newest scans, so the field keeps a step-to-step jitter and is tuned to the last
+        place seen. These ``steps`` (default: trainer.final_steps) draw batches from the replay
+        buffer alone and decay the learning rate by a cosine to ``final_lr_factor`` of its value,
+        which averages that jitter out; the learning rate is restored afterwards, so mapping can
+        go on. ``progress``, if given, wraps the step range (e.g. tqdm). ``stats.scan_max`` then
+        holds the final steps' maxima, as it holds a scan's. Returns the last step's losses.
         """
         steps = self.cfg.trainer.final_steps if steps is None else steps
         lr0, end = self.cfg.trainer.learning_rate, self.cfg.trainer.final_lr_factor
@@ -305,12 +309,10 @@ class Trainer:
         try:
             for i in (progress or iter)(range(steps)):
                 cosine = 0.5 * (1.0 + math.cos(math.pi * i / max(1, steps - 1)))
-                for group in self.optimizer.param_groups:
-                    group["lr"] = lr0 * (end + (1.0 - end) * cosine)
+                self.set_learning_rate(lr0 * (end + (1.0 - end) * cosine))
                 losses = self.step(replay_only=True)
         finally:
-            for group in self.optimizer.param_groups:
-                group["lr"] = lr0
+            self.set_learning_rate(lr0)
         return losses
 
     # ------------------------------------------------------------------ outputs
@@ -319,5 +321,10 @@ class Trainer:
         with self.lock:
             return self.field.frozen_copy()
 
-    def memory_bytes(self) -> int:
-        return self.field.octree.memory_bytes() + self.replay.memory_bytes()
+    def memory_bytes(self) -> dict[str, int]:
+        """Bytes held per part: octree (features and tables), Adam's moments, replay buffer."""
+        moments = sum(t.numel() * t.element_size() for ts in (self.feature_optimizer.exp_avg,
+                                                              self.feature_optimizer.exp_avg_sq)
+                      for t in ts if t is not None)
+        return {"octree": self.field.octree.memory_bytes(), "adam": moments,
+                "replay": self.replay.memory_bytes()}

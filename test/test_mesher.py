@@ -17,8 +17,10 @@ import scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros.field import NeuralSDF
 from hessianforge_ros.mesher import Mesher
-from hessianforge_ros.sampling import SURFACE, approach, sample_scan, surface_band
-from hessianforge_ros.trainer import Trainer
+from hessianforge_ros import morton
+from hessianforge_ros.ingest import scan_leaves
+from hessianforge_ros.mapper import Mapper
+from hessianforge_ros.sampling import SURFACE, sample_scan
 from test_training import TRAJECTORY, small_config
 
 SHIFT = np.array([0.013, 0.017, 0.011])  # scene offset (m), off the 0.1 m grid
@@ -58,17 +60,30 @@ def fill(field, points, seen=None):
     field.octree.add_seen(points if seen is None else seen)
 
 
+def leaf_centres(field, codes: np.ndarray) -> torch.Tensor:
+    """(K,3) centres (m) of the leaves of Morton ``codes``."""
+    ijk = morton.decode(torch.from_numpy(codes)).float()
+    return (ijk + 0.5) * field.octree.leaf_size
+
+
+def seen_by(field, cfg, hits: np.ndarray, origin: np.ndarray, depth: float) -> torch.Tensor:
+    """Centres of the leaves the last ``depth`` metres of the rays to ``hits`` cross, as ingestion
+    marks them seen free."""
+    _, seen = scan_leaves(hits, origin, field.octree.leaf_size, cfg.sampling.surface_sigma, depth, 0.0)
+    return leaf_centres(field, seen)
+
+
 def allocate_from_scans(field, cfg, origins=ORIGINS, x_limit=None, max_range=8.0):
-    """Grow the octree over the surface samples of exact scans, as ``Trainer.add_scan`` does."""
-    gen = torch.Generator().manual_seed(0)
+    """Grow the octree over the surface samples of exact scans (as training fits them) and mark
+    the leaves their rays see free, as ingestion does."""
+    rng = np.random.default_rng(0)
     for origin in origins:
         _, exact = scenes.scan(origin - SHIFT, max_range=max_range, x_limit=x_limit,
                                beams=16, columns=180)
-        hits = torch.from_numpy((exact + SHIFT).astype(np.float32))
-        origin = torch.tensor(origin, dtype=torch.float32)
-        samples = sample_scan(hits, origin, cfg.sampling, gen)
-        fill(field, samples.points[samples.kind == SURFACE], approach(
-            hits, origin, cfg.sampling, cfg.mesher.free_side_depth, field.octree.ray_step))
+        hits = (exact + SHIFT).astype(np.float32)
+        samples = sample_scan(hits, origin, cfg.sampling, rng)
+        fill(field, samples.points[samples.kind == SURFACE],
+             seen_by(field, cfg, hits, origin, cfg.mesher.free_side_depth))
     return field
 
 
@@ -215,12 +230,12 @@ def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_m
     cfg = mesher_config()
     r, a = np.meshgrid(np.arange(12.0, 20.0, 0.1), np.deg2rad(np.arange(-20.0, 20.0, 0.25)), indexing="ij")
     hits = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3)
-    origin = torch.tensor([0.0, 0.0, z0 + 1.7])
+    origin = np.array([0.0, 0.0, z0 + 1.7])
 
     def mesh_with(margin):
         field = ExactField(cfg, fn=lambda p: p[:, 2] - z0)
-        fill(field, surface_band(torch.tensor(hits, dtype=torch.float32), origin, cfg.sampling,
-                                 field.octree.ray_step, margin))
+        band, _ = scan_leaves(hits, origin, field.octree.leaf_size, cfg.sampling.surface_sigma, 0.0, margin)
+        fill(field, leaf_centres(field, band))
         return Mesher(cfg.mesher).full_mesh(field)
 
     assert len(mesh_with(0.0).faces) == 0
@@ -238,23 +253,21 @@ def test_a_field_turning_positive_again_behind_the_ground_is_not_meshed_there():
     z0 = 0.111
     cfg = mesher_config()
     r, a = np.meshgrid(np.arange(3.0, 10.0, 0.1), np.deg2rad(np.arange(-20.0, 20.0, 0.5)), indexing="ij")
-    hits = torch.tensor(np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3),
-                        dtype=torch.float32)
-    origin = torch.tensor([0.0, 0.0, z0 + 1.7])
-    behind = torch.cat([hits + torch.tensor([0.0, 0.0, dz]) for dz in np.arange(RES, -0.5, -0.05)])
+    hits = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3).astype(np.float32)
+    origin = np.array([0.0, 0.0, z0 + 1.7])
+    behind = torch.cat([torch.from_numpy(hits) + torch.tensor([0.0, 0.0, dz]) for dz in np.arange(RES, -0.5, -0.05)])
 
     def mesh_with(depth):
         c = mesher_config(**{"mesher.free_side_depth": depth})
         field = ExactField(c, fn=lambda p: np.abs(p[:, 2] - z0 + 0.15) - 0.15)  # zero at z0, z0 - 0.3
-        fill(field, behind, approach(hits, origin, c.sampling, 1.0, field.octree.ray_step))
+        fill(field, behind, seen_by(field, c, hits, origin, 1.0))
         return Mesher(c.mesher).full_mesh(field)
 
     ghost = mesh_with(0.0).vertices[:, 2]
     assert (np.abs(ghost - z0) < 1e-3).sum() > 1000 and (np.abs(ghost - z0 + 0.3) < 1e-3).sum() > 1000
     mesh = mesh_with(1.0)
     assert np.abs(mesh.vertices[:, 2] - z0).max() < 1e-3  # the ghost layer is gone
-    inner = hits[(torch.from_numpy(r.ravel()) > 3.5) & (torch.from_numpy(r.ravel()) < 9.5)
-                 & (torch.from_numpy(np.abs(a.ravel())) < np.deg2rad(19.0))].numpy()
+    inner = hits[(r.ravel() > 3.5) & (r.ravel() < 9.5) & (np.abs(a.ravel()) < np.deg2rad(19.0))]
     d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
     assert np.mean(d < 0.1) > 0.99  # and the ground is whole
 
@@ -403,14 +416,14 @@ def test_field_without_a_zero_crossing_gives_an_empty_mesh():
 
 # ---------------------------------------------------------------------------- (g) trained field
 def test_trained_field_meshes_near_the_true_surface():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.batch_size": 1024,
-                                 "trainer.torch_threads": 1}))
+    mapper = Mapper(small_config(**{"loss.hessian_mode": "off", "trainer.batch_size": 1024,
+                                    "trainer.torch_threads": 1}), use_odometry=False)
     rng = np.random.default_rng(0)
     for origin in TRAJECTORY[1:3]:
         noisy, _ = scenes.scan(origin, noise=0.02, rng=rng, max_range=8.0, beams=16, columns=180)
-        tr.train_scan(noisy, origin)
-    for _ in range(40):
-        tr.step()
+        mapper.integrate(noisy, origin)
+    mapper.train(40)
+    tr = mapper.trainer
     mesh = Mesher(tr.cfg.mesher).full_mesh(tr.snapshot())
     assert len(mesh.faces) > 1000
     err = np.abs(scenes.sdf(mesh.vertices))

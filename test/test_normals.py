@@ -4,7 +4,7 @@ import torch
 
 import scenes
 from hessianforge_ros.config import SamplingConfig
-from hessianforge_ros.normals import HitMap, incidence_cosines, pca_normals
+from hessianforge_ros.normals import HitMap, ScanNormals, _eigen, incidence_cosines, pca_normals
 from hessianforge_ros.sampling import sample_scan
 
 
@@ -33,9 +33,9 @@ def ground_hits() -> np.ndarray:
 def sample_ground(cfg: SamplingConfig, plane: bool = True):
     """Samples of the ground scan (tangent-plane labels, or projective ones) and each ray's cosine (N,)."""
     ground = ground_hits()
-    cos = torch.tensor(incidence_cosines(ground, ORIGIN, 32, floor=0.01), dtype=torch.float32)
-    pts, org = torch.tensor(ground, dtype=torch.float32), torch.tensor(ORIGIN, dtype=torch.float32)
-    return sample_scan(pts, org, cfg, torch.Generator().manual_seed(0), cos if plane else None), cos
+    cos = incidence_cosines(ground, ORIGIN, 32, floor=0.01)
+    samples = sample_scan(ground, ORIGIN, cfg, np.random.default_rng(0), cos if plane else None)
+    return samples, torch.tensor(cos, dtype=torch.float32)
 
 
 def test_incidence_cosine_on_the_ground_is_height_over_range():
@@ -79,38 +79,61 @@ def test_cosines_of_chosen_rays_use_the_whole_scan_as_neighbours():
     assert np.all(full[::97] == 1.0)
 
 
+def rows(points) -> list:
+    """Points as a sorted list of rows (the hit map keeps them in voxel-key order)."""
+    return sorted(map(tuple, np.asarray(points).tolist()))
+
+
 def test_hit_map_keeps_the_first_point_per_voxel_within_the_radius():
     m = HitMap(voxel=0.5, radius=10.0)
     m.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.1, 0.0, 0.0], [np.nan, 0.0, 0.0]]), np.zeros(3))
     m.add(np.array([[0.3, 0.3, 0.3], [9.0, 0.0, 0.0]]), np.zeros(3))  # first voxel taken: skipped
-    np.testing.assert_allclose(m.points, [[0.1, 0.1, 0.1], [1.1, 0.0, 0.0], [9.0, 0.0, 0.0]])
+    assert rows(m.points) == rows([[0.1, 0.1, 0.1], [1.1, 0.0, 0.0], [9.0, 0.0, 0.0]])
+    assert np.all(np.diff(m.keys) > 0)
     m.add(np.zeros((0, 3)), np.array([15.0, 0.0, 0.0]))  # the sensor moved: only x = 9 is near
     np.testing.assert_allclose(m.points, [[9.0, 0.0, 0.0]])
 
 
-def test_a_loaded_hit_map_keeps_order_and_one_point_per_voxel_and_goes_on_as_before():
+def test_a_loaded_hit_map_keeps_one_point_per_voxel_and_goes_on_as_before():
     saved = np.array([[1.1, 0.0, 0.0], [0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [np.inf, 0.0, 0.0]])
     m = HitMap(voxel=0.5, radius=10.0)
     m.load(saved)
-    np.testing.assert_allclose(m.points, [[1.1, 0.0, 0.0], [0.1, 0.1, 0.1]])
+    assert rows(m.points) == rows([[1.1, 0.0, 0.0], [0.1, 0.1, 0.1]])
     m.add(np.array([[0.3, 0.3, 0.3], [2.6, 0.0, 0.0]]), np.zeros(3))  # its voxels count as taken
-    np.testing.assert_allclose(m.points, [[1.1, 0.0, 0.0], [0.1, 0.1, 0.1], [2.6, 0.0, 0.0]])
+    assert rows(m.points) == rows([[1.1, 0.0, 0.0], [0.1, 0.1, 0.1], [2.6, 0.0, 0.0]])
 
 
-def test_hit_map_resolves_far_ground_that_one_scan_sees_as_rings():
-    lidar = dict(noise=0.02, max_range=30.0, beams=16, columns=2048)  # rings metres apart out there
-    hits, _ = scenes.scan(ORIGIN, **lidar)
+def test_closed_form_eigen_decomposition_matches_lapack():
+    rng = np.random.default_rng(3)
+    spread = rng.normal(size=(500, 32, 3)) * np.array([1.0, 0.3, 0.01])
+    rot = np.linalg.qr(rng.normal(size=(500, 3, 3)))[0]
+    nb = spread @ rot
+    nb -= nb.mean(axis=1, keepdims=True)
+    cov = np.matmul(nb.transpose(0, 2, 1), nb) / 32
+    values, vector = _eigen(cov)
+    ref_values, ref_vectors = np.linalg.eigh(cov)
+    np.testing.assert_allclose(values, ref_values, atol=1e-12 * np.abs(ref_values).max())
+    assert np.abs(np.einsum("ni,ni->n", vector, ref_vectors[:, :, 0])).min() > 1 - 1e-9
+
+
+def test_scan_normals_reuse_estimates_and_look_again_from_closer():
+    # A second scan from the same place reuses every estimate; rays into the same voxels from
+    # under half the range estimate again, and both agree with estimates from scratch.
+    hits, _ = scenes.scan(ORIGIN, max_range=12.0)
     r = np.linalg.norm(hits - ORIGIN, axis=1)
-    far = np.flatnonzero((np.abs(hits[:, 2]) < 0.1) & (r > 15.0) & (r < 25.0))
-    expected = ORIGIN[2] / r[far]
-    alone = incidence_cosines(hits, ORIGIN, 32, 0.01, index=far)
-    assert (alone < 1.0).mean() < 0.05
-    m = HitMap(voxel=0.1, radius=40.0)
-    for x in (-16.0, -8.0, 8.0, 16.0):
-        for y in (-8.0, 8.0):
-            origin = ORIGIN + [x, y, 0.0]
-            m.add(scenes.scan(origin, rng=np.random.default_rng(int(100 + x + 2 * y)), **lidar)[0], origin)
-    cos = incidence_cosines(hits, ORIGIN, 32, 0.01, index=far, support=m.points)
-    resolved = cos < 1.0
-    assert resolved.mean() > 0.5
-    assert np.median(np.abs(cos - expected)[resolved]) < 0.01
+    patch = np.flatnonzero((np.abs(hits[:, 2]) < 1e-6) & (r > 7.0) & (r < 9.0) & (np.abs(hits[:, 1]) < 1.2) & (hits[:, 0] < 0))
+    assert len(patch) > 50
+    normals = ScanNormals(k=32, floor=0.01, voxel=0.1, radius=40.0)
+    first = normals.cosines(hits[patch], ORIGIN, hits)
+    assert normals.estimated == len(patch)
+    np.testing.assert_allclose(first, incidence_cosines(hits, ORIGIN, 32, 0.01, index=patch))
+    again = normals.cosines(hits[patch], ORIGIN, hits)
+    assert normals.estimated == 0
+    np.testing.assert_allclose(again, first)
+    above = np.r_[hits[patch, :2].mean(axis=0), ORIGIN[2]]  # over the patch: ranges under 3 m
+    closer = normals.cosines(hits[patch], above, hits)
+    assert normals.estimated == len(patch)
+    expected = above[2] / np.linalg.norm(hits[patch] - above, axis=1)
+    resolved = closer < 1.0
+    assert resolved.mean() > 0.8
+    np.testing.assert_allclose(closer[resolved], expected[resolved], atol=0.02)

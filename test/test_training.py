@@ -6,8 +6,10 @@ import torch
 import scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros import trainer as trainer_module
-from hessianforge_ros.sampling import one_per_voxel
-from hessianforge_ros.trainer import Trainer, spread
+from hessianforge_ros.mapper import Mapper
+from hessianforge_ros.raycast import first_per_cube
+from hessianforge_ros.row_adam import RowAdam
+from hessianforge_ros.trainer import spread
 
 TRAJECTORY = [np.array([x, -1.0, 1.5]) for x in np.linspace(-5.0, 6.0, 6)]
 
@@ -21,10 +23,15 @@ def small_config(**overrides):
     return config_from_flat(values)
 
 
-def surface_error(trainer, exact, near=None):
+def engine(**overrides) -> Mapper:
+    """A mapper with the small settings, fed posed scans (no odometry)."""
+    return Mapper(small_config(**overrides), use_odometry=False)
+
+
+def surface_error(mapper, exact):
     """RMS of the predicted SDF (m) at exact surface points (|grad u| ~ 1: distance to the zero set)."""
     pts = torch.from_numpy(exact)
-    sdf, inside = trainer.field.query(pts)
+    sdf, inside = mapper.trainer.field.query(pts)
     assert inside.float().mean() > 0.8
     return float(sdf[inside].pow(2).mean().sqrt())
 
@@ -34,92 +41,93 @@ def dense_region(points, origins, radius=6.0):
     return points[d < radius]
 
 
-def map_trajectory(tr):
-    """Train on the six scans of TRAJECTORY (2 cm noise); returns the densely seen exact surface (M,3)."""
+def map_trajectory(mapper):
+    """Map the six scans of TRAJECTORY (2 cm noise); returns the densely seen exact surface (M,3)."""
     rng = np.random.default_rng(0)
     exact_all = []
     for origin in TRAJECTORY:
         noisy, exact = scenes.scan(origin, noise=0.02, rng=rng, max_range=12.0)
         exact_all.append(exact)
-        tr.train_scan(noisy, origin)
+        mapper.integrate(noisy, origin)
     return dense_region(np.concatenate(exact_all)[::3], TRAJECTORY)
 
 
 def test_zero_level_set_within_2cm_rms_of_the_true_surface():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
-    exact = map_trajectory(tr)
-    for _ in range(200):
-        tr.step()
-    rms = surface_error(tr, exact)
+    mapper = engine(**{"loss.hessian_mode": "off"})
+    exact = map_trajectory(mapper)
+    mapper.train(200)
+    rms = surface_error(mapper, exact)
     print(f"surface RMS {rms * 100:.2f} cm over {len(exact)} points")
     assert rms < 0.02
 
 
 def test_region_a_is_not_forgotten_while_training_region_b():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 30}))
+    mapper = engine(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 30})
     rng = np.random.default_rng(1)
     a_origins = TRAJECTORY[:3]
     exact_a = []
     for o in a_origins:
         noisy, exact = scenes.scan(o, noise=0.01, rng=rng, max_range=8.0, x_limit=(-9.0, -0.5))
         exact_a.append(exact)
-        tr.train_scan(noisy, o)
-    for _ in range(60):
-        tr.step()
+        mapper.integrate(noisy, o)
+    mapper.train(60)
     exact_a = dense_region(np.concatenate(exact_a)[::3], a_origins, 5.0)
-    before = surface_error(tr, exact_a)
+    before = surface_error(mapper, exact_a)
     for o in TRAJECTORY[3:]:
         noisy, _ = scenes.scan(o, noise=0.01, rng=rng, max_range=8.0, x_limit=(0.5, 12.0))
-        tr.train_scan(noisy, o, steps=60)
-    after = surface_error(tr, exact_a)
+        mapper.integrate(noisy, o, steps=60)
+    after = surface_error(mapper, exact_a)
     print(f"region A RMS before {before * 100:.2f} cm, after B {after * 100:.2f} cm")
     assert after - before < 0.01
 
 
 def test_thousand_steps_with_every_term_stay_finite():
-    tr = Trainer(small_config(**{"trainer.batch_size": 512, "loss.hessian_mode": "hybrid",
-                                 "loss.hessian_samples": 32, "loss.hessian_weight": 1e-4,
-                                 "sampling.rays_per_scan": 2000, "decoder.hidden_dim": 16}))
+    mapper = engine(**{"trainer.batch_size": 512, "loss.hessian_mode": "hybrid",
+                       "loss.hessian_samples": 32, "loss.hessian_weight": 1e-4,
+                       "sampling.rays_per_scan": 2000, "decoder.hidden_dim": 16})
     rng = np.random.default_rng(2)
     noisy, _ = scenes.scan(TRAJECTORY[2], noise=0.05, rng=rng, beams=16, columns=180)
     noisy[::50] += rng.normal(0, 1.0, noisy[::50].shape).astype(np.float32)  # outliers
-    tr.add_scan(noisy, TRAJECTORY[2])
+    mapper.ingest(noisy, TRAJECTORY[2])
     seen = set()
     for _ in range(1000):
-        losses = tr.step()
+        losses = mapper.step()
         seen |= set(losses)
         assert all(np.isfinite(v) for v in losses.values()), losses
-    assert {"bce", "eikonal", "hessian"} <= seen
-    for p in tr.field.parameters():
+    assert {"bce", "eikonal", "hessian"} <= set(seen)
+    for p in mapper.trainer.field.parameters():
         assert torch.isfinite(p).all()
 
 
-def test_optimizer_state_survives_octree_growth():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+def test_feature_moments_follow_octree_growth_and_only_touched_rows_move():
+    mapper = engine(**{"loss.hessian_mode": "off", "trainer.batch_size": 256})
     noisy, _ = scenes.scan(TRAJECTORY[0], noise=0.01, max_range=6.0)
-    tr.train_scan(noisy, TRAJECTORY[0], steps=3)
-    params_before = list(tr.optimizer.param_groups[0]["params"])
+    mapper.integrate(noisy, TRAJECTORY[0], steps=3)
+    octree, adam = mapper.trainer.field.octree, mapper.trainer.feature_optimizer
+    rows_before = [p.shape[0] for p in octree.features]
     noisy, _ = scenes.scan(TRAJECTORY[-1], noise=0.01, max_range=6.0)
-    tr.train_scan(noisy, TRAJECTORY[-1], steps=1)
-    current = list(tr.field.octree.features.parameters())
-    assert [id(p) for p in tr.optimizer.param_groups[0]["params"]] == [id(p) for p in current]
-    assert any(a is not b for a, b in zip(params_before, current)), "the octree should have grown"
-    for p in current:
-        state = tr.optimizer.state[p]
-        assert state["exp_avg"].shape == p.shape
+    mapper.ingest(noisy, TRAJECTORY[-1])
+    assert any(p.shape[0] > n for p, n in zip(octree.features, rows_before)), "the octree should have grown"
+    before = [p.detach().clone() for p in octree.features]
+    mapper.trainer.step()
+    for p, old, m, v in zip(octree.features, before, adam.exp_avg, adam.exp_avg_sq):
+        assert m.shape == p.shape == v.shape
+        moved = (p.detach() != old).any(dim=1)
+        assert moved.any() and not moved[(m == 0).all(dim=1)].any()  # only rows with a gradient
+    finest = (octree.features[0].detach() != before[0]).any(dim=1)
+    assert int(finest.sum()) < 0.5 * octree.counts[0]  # a batch touches a few of the leaves' rows
 
 
 def test_snapshot_is_independent_of_further_training():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
+    mapper = engine(**{"loss.hessian_mode": "off"})
     noisy, exact = scenes.scan(TRAJECTORY[1], noise=0.01, max_range=6.0)
-    tr.train_scan(noisy, TRAJECTORY[1], steps=5)
-    snap = tr.snapshot()
+    mapper.integrate(noisy, TRAJECTORY[1], steps=5)
+    snap = mapper.trainer.snapshot()
     q = torch.from_numpy(exact[:1000])
     before = snap.query(q)[0].clone()
-    for _ in range(5):
-        tr.step()
+    mapper.train(5)
     assert torch.allclose(snap.query(q)[0], before, equal_nan=True)
-    assert not torch.allclose(tr.field.query(q)[0], before, equal_nan=True)
+    assert not torch.allclose(mapper.trainer.field.query(q)[0], before, equal_nan=True)
 
 
 def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_path):
@@ -127,7 +135,6 @@ def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_p
     # One process holds both, so each continues from the same state of torch's global generator
     # (a real resume restores it from the file). Without Adam's moments (checkpoints before they
     # were saved) the first steps after a restart are full-size and the two fields part.
-    from hessianforge_ros.mapper import Mapper
     settings = {"loss.hessian_mode": "hybrid", "trainer.steps_per_scan": 10, "sampling.rays_per_scan": 2000}
     rng = np.random.default_rng(5)
     scans = [scenes.scan(o, noise=0.01, rng=rng, max_range=8.0)[0] for o in TRAJECTORY[:3]]
@@ -144,8 +151,11 @@ def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_p
     restored, stale, idle = (Mapper.from_checkpoint(tmp_path / "map.pt", small_config(**settings), False)
                              for _ in range(3))
     stale.trainer.optimizer.state.clear()
+    stale.trainer.feature_optimizer = RowAdam(stale.trainer.field.octree.levels,
+                                              stale.cfg.trainer.learning_rate)
     rng_state = torch.get_rng_state()
-    assert len(restored.trainer.hit_map.points) == len(original.trainer.hit_map.points) > 0
+    hit_map = lambda mapper: mapper.front.ingestor.normals.map  # noqa: E731
+    assert len(hit_map(restored)) == len(hit_map(original)) > 0
     fields = {}
     for name, mapper in (("original", original), ("restored", restored), ("stale", stale)):
         torch.set_rng_state(rng_state)
@@ -161,79 +171,84 @@ def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_p
           f"{float(diff['restored'].median()):.2e} m; with fresh Adam moments {restarted:.2e}, "
           f"{float(diff['stale'].median()):.2e} m")
     assert resumed < 1e-5 and restarted > 100 * 1e-5
-    assert np.array_equal(restored.trainer.hit_map.points, original.trainer.hit_map.points)
+    assert np.array_equal(hit_map(restored).points, hit_map(original).points)
+    np.testing.assert_array_equal(hit_map(restored).normal_range, hit_map(original).normal_range)
     # a restored map can be finished (final steps) before any new scan arrives
-    assert {"bce", "eikonal"} <= set(idle.trainer.consolidate(2))
+    assert {"bce", "eikonal"} <= set(idle.consolidate(2))
 
 
 @pytest.fixture(scope="module")
 def one_scan():
-    """A trainer after one noiseless scan of which 200 rays were drawn: (trainer, hits (N,3),
+    """A mapper after one noiseless scan of which 200 rays were drawn: (mapper, hits (N,3),
     rays from the sensor to them (N,3), their lengths (N,1))."""
-    tr = Trainer(small_config(**{"sampling.rays_per_scan": 200}))
+    mapper = engine(**{"sampling.rays_per_scan": 200})
     origin = TRAJECTORY[2]
     noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
-    tr.add_scan(noisy, origin)
+    mapper.ingest(noisy, origin)
     hits = torch.from_numpy(noisy.astype(np.float32))
     ray = hits - torch.from_numpy(origin.astype(np.float32))
-    return tr, hits, ray, ray.norm(dim=1, keepdim=True)
+    return mapper, hits, ray, ray.norm(dim=1, keepdim=True)
 
 
 def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays(one_scan):
     # 200 of ~10^4 rays are drawn for training; the octree must still cover every hit, with
     # leaves on both sides of the surface along the ray, or the mesher leaves holes between the
     # drawn rays.
-    tr, hits, ray, r = one_scan
-    valid = r[:, 0] > tr.cfg.sampling.min_range
+    mapper, hits, ray, r = one_scan
+    valid = r[:, 0] > mapper.cfg.sampling.min_range
     d = ray / r
-    sigma = tr.cfg.sampling.surface_sigma
+    sigma = mapper.cfg.sampling.surface_sigma
     offset = (torch.rand(int(valid.sum()), 1) * 4.0 - 2.0) * sigma  # anywhere in the +-2 sigma band
-    covered = tr.field.octree.inside(hits[valid] + offset * d[valid]).float().mean()
-    # band points lie a quarter leaf apart; between two of them a ray may clip the corner of
-    # a leaf that neither falls in, so coverage of the continuous band is nearly, not exactly, full
+    covered = mapper.trainer.field.octree.inside(hits[valid] + offset * d[valid]).float().mean()
+    # one ray is walked per quarter-leaf cube of hits: its neighbours in the cube run within
+    # that distance and cross the same leaves but for slivers
     assert covered > 0.995, covered
 
 
 def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free(one_scan):
     # the mesher keeps a zero crossing only where its free side lies in such leaves
-    tr, hits, ray, r = one_scan
-    valid = (r[:, 0] > tr.cfg.sampling.min_range) & (r[:, 0] > tr.cfg.mesher.free_side_depth)
-    t = torch.rand(int(valid.sum()), 1) * tr.cfg.mesher.free_side_depth
+    mapper, hits, ray, r = one_scan
+    depth = mapper.cfg.mesher.free_side_depth
+    valid = (r[:, 0] > mapper.cfg.sampling.min_range) & (r[:, 0] > depth)
+    t = torch.rand(int(valid.sum()), 1) * depth
     before = hits[valid] - t * ray[valid] / r[valid]
-    assert tr.field.octree.seen_free(before).float().mean() > 0.995  # corner clips, as for the band
-    assert not tr.field.octree.seen_free(hits[valid] + 2.0 * ray[valid] / r[valid]).all()
+    octree = mapper.trainer.field.octree
+    assert octree.seen_free(before).float().mean() > 0.995  # slivers, as for the band
+    assert not octree.seen_free(hits[valid] + 2.0 * ray[valid] / r[valid]).all()
 
 
-def test_one_per_voxel_keeps_the_first_point_of_each_cube_in_input_order():
-    pts = torch.tensor([[0.01, 0.0, 0.0], [5.0, 5.0, 5.0], [0.04, 0.02, 0.03], [-0.01, 0.0, 0.0],
-                        [5.04, 5.01, 5.0], [0.06, 0.0, 0.0]])
-    assert one_per_voxel(pts, 0.05).tolist() == [0, 1, 3, 5]
-    assert one_per_voxel(pts[:0], 0.05).numel() == 0
+def test_first_per_cube_keeps_the_first_point_of_each_cube_in_input_order():
+    pts = np.array([[0.01, 0.0, 0.0], [5.0, 5.0, 5.0], [0.04, 0.02, 0.03], [-0.01, 0.0, 0.0],
+                    [5.04, 5.01, 5.0], [0.06, 0.0, 0.0]])
+    assert first_per_cube(pts, 0.05).tolist() == [0, 1, 3, 5]
+    assert first_per_cube(pts[:0], 0.05).size == 0
 
 
 def test_gradient_spikes_are_clipped_before_the_optimiser_step():
     # A blow-up of the Hessian term once produced a gradient norm of 1e10; Adam, being scale-free,
     # would have moved every weight by ~3 lr. The step must clip the total norm first.
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.max_grad_norm": 1.0}))
+    mapper = engine(**{"loss.hessian_mode": "off", "trainer.max_grad_norm": 1.0})
     origin = TRAJECTORY[2]
     noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(3), max_range=8.0)
-    tr.add_scan(noisy, origin)
+    mapper.ingest(noisy, origin)
+    tr = mapper.trainer
     tr.cfg.loss.bce_weight = 1e8  # a loss 1e8 times too large: an exploding term
+    clipped = tr._clipped(tr._gradients(tr.forward(tr._batch())))
+    assert tr.stats.last_grad_norm > 1e3
+    assert float(torch.nn.utils.get_total_norm([g for g in clipped if g is not None])) <= 1.0 + 1e-4
     tr.step()
     assert tr.stats.last_grad_norm > 1e3
-    total = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in tr._parameters() if p.grad is not None]))
-    assert float(total) <= 1.0 + 1e-4
 
 
-def _split_gradients(tr: Trainer) -> tuple[list, list, torch.Tensor]:
+def _split_gradients(tr) -> tuple[list, list, object]:
     """The data terms' and the Hessian term's gradients of one batch, each on its own."""
     torch.manual_seed(5)
-    terms = tr.losses(tr._batch())
-    params = tr._parameters()
+    graph = tr.forward(tr._batch())
+    terms = graph.terms
     data = sum(v for k, v in terms.items() if k not in ("hessian", "total"))
-    g_data = torch.autograd.grad(data, params, allow_unused=True, retain_graph=True)
-    g_hess = torch.autograd.grad(terms["hessian"], params, allow_unused=True, retain_graph=True)
-    return list(g_data), list(g_hess), terms
+    g_data = torch.autograd.grad(data, graph.params, allow_unused=True, retain_graph=True)
+    g_hess = torch.autograd.grad(terms["hessian"], graph.params, allow_unused=True, retain_graph=True)
+    return list(g_data), list(g_hess), graph
 
 
 def _norm(grads) -> float:
@@ -244,43 +259,44 @@ def _norm(grads) -> float:
 def test_hessian_gradient_is_bounded_by_a_fraction_of_the_data_gradient(weight, bounded):
     # The biharmonic residual once fed back through the decoder until the field blew up; its
     # gradient may steer the fit but never outweigh the data: |g_hess| <= ratio * |g_data|.
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.hessian_grad_ratio": 0.5}))
+    mapper = engine(**{"loss.hessian_mode": "off", "trainer.hessian_grad_ratio": 0.5})
     origin = TRAJECTORY[2]
     noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(3), max_range=8.0)
-    tr.train_scan(noisy, origin, steps=30)  # a fitted field has curvature for the term to see
+    mapper.integrate(noisy, origin, steps=30)  # a fitted field has curvature for the term to see
+    tr = mapper.trainer
     tr.cfg.loss.hessian_mode, tr.cfg.loss.hessian_weight = "hybrid", weight
-    g_data, g_hess, terms = _split_gradients(tr)
-    tr.optimizer.zero_grad(set_to_none=True)
-    tr._backward(terms)
+    g_data, g_hess, graph = _split_gradients(tr)
+    grads = tr._gradients(graph)
     scale = tr.stats.hessian_grad_scale
     expected = 0.5 * _norm(g_data) / _norm(g_hess) if bounded else 1.0
     assert (expected < 1.0) == bounded
     assert scale == pytest.approx(expected, rel=1e-4)
-    for p, gd, gh in zip(tr._parameters(), g_data, g_hess):
+    for g, gd, gh, p in zip(grads, g_data, g_hess, graph.params):
         if gd is not None or gh is not None:
             want = (0 if gd is None else gd) + (0 if gh is None else scale * gh)
-            torch.testing.assert_close(p.grad, torch.as_tensor(want).expand_as(p), rtol=1e-4, atol=1e-9)
+            torch.testing.assert_close(g, torch.as_tensor(want).expand_as(p), rtol=1e-4, atol=1e-9)
 
 
-def test_hessian_samples_are_spread_over_the_current_scan_and_the_replayed_map(monkeypatch):
-    # The batch is [current scan | replay]; the term must regularise the whole map, not only the
+def test_hessian_samples_are_spread_over_the_newest_scan_and_the_replayed_map(monkeypatch):
+    # The batch is [newest scan | replay]; the term must regularise the whole map, not only the
     # newest scan's samples (the first near-surface rows of the batch).
-    tr = Trainer(small_config(**{"loss.hessian_mode": "hybrid", "loss.hessian_weight": 1e-6,
-                                 "trainer.replay_fraction": 0.5}))
+    mapper = engine(**{"loss.hessian_mode": "hybrid", "loss.hessian_weight": 1e-6,
+                       "trainer.replay_fraction": 0.5})
     rng = np.random.default_rng(4)
     for origin in (TRAJECTORY[0], TRAJECTORY[-1]):  # two scans 11 m apart
         noisy, _ = scenes.scan(origin, noise=0.0, rng=rng, max_range=5.0)
-        tr.add_scan(noisy, origin)
+        mapper.ingest(noisy, origin)
     seen = []
-    monkeypatch.setattr(trainer_module, "hessian_energy",
-                        lambda field, xs, mode, h: seen.append(xs) or xs.sum() * 0.0)
-    tr.losses(tr._batch())
+    stencil = trainer_module.stencil_points
+    monkeypatch.setattr(trainer_module, "stencil_points", lambda xs, h: seen.append(xs) or stencil(xs, h))
+    tr = mapper.trainer
+    tr.forward(tr._batch())
     (xs,) = seen
     assert xs.shape[0] == tr.cfg.loss.hessian_samples
     first, last = TRAJECTORY[0][0], TRAJECTORY[-1][0]
     near_first = (xs[:, 0] - first).abs() < 5.5
     near_last = (xs[:, 0] - last).abs() < 5.5
-    assert near_last.sum() > 10 and near_first.sum() > 10  # the current scan and the replayed one
+    assert near_last.sum() > 10 and near_first.sum() > 10  # the newest scan and the replayed one
 
 
 def test_spread_picks_evenly_including_both_ends():
@@ -342,14 +358,16 @@ def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp
 
 
 def test_final_steps_decay_the_learning_rate_over_replayed_batches_and_restore_it():
-    tr = Trainer(small_config(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 2,
-                                 "trainer.final_lr_factor": 0.1}))
+    mapper = engine(**{"loss.hessian_mode": "off", "trainer.steps_per_scan": 2,
+                       "trainer.final_lr_factor": 0.1})
     noisy, _ = scenes.scan(TRAJECTORY[0], noise=0.01, rng=np.random.default_rng(4), max_range=8.0)
-    tr.train_scan(noisy, TRAJECTORY[0])
+    mapper.integrate(noisy, TRAJECTORY[0])
+    tr = mapper.trainer
     lr0, seen = tr.cfg.trainer.learning_rate, []
     batch = tr._batch
 
     def recording_batch(replay_only=False):
+        assert tr.feature_optimizer.lr == tr.optimizer.param_groups[0]["lr"]
         seen.append((tr.optimizer.param_groups[0]["lr"], replay_only))
         return batch(replay_only)
     tr._batch = recording_batch
@@ -358,20 +376,19 @@ def test_final_steps_decay_the_learning_rate_over_replayed_batches_and_restore_i
     assert all(replay_only for _, replay_only in seen) and len(seen) == 5
     assert lrs[0] == pytest.approx(lr0) and lrs[-1] == pytest.approx(0.1 * lr0)
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
-    assert all(g["lr"] == lr0 for g in tr.optimizer.param_groups)
+    assert all(g["lr"] == lr0 for g in tr.optimizer.param_groups) and tr.feature_optimizer.lr == lr0
 
 
 def test_final_steps_fit_the_surface_better_than_as_many_constant_rate_steps():
     # the same map finished two ways: 200 more ordinary steps, or 200 final steps
     errors = {}
     for finish in ("steps", "final"):
-        tr = Trainer(small_config(**{"loss.hessian_mode": "off"}))
-        exact = map_trajectory(tr)
+        mapper = engine(**{"loss.hessian_mode": "off"})
+        exact = map_trajectory(mapper)
         if finish == "final":
-            tr.consolidate(200)
+            mapper.consolidate(200)
         else:
-            for _ in range(200):
-                tr.step()
-        errors[finish] = surface_error(tr, exact)
+            mapper.train(200)
+        errors[finish] = surface_error(mapper, exact)
     print({k: f"{v * 100:.2f} cm" for k, v in errors.items()})
     assert errors["final"] < errors["steps"]

@@ -141,7 +141,7 @@ def main(argv=None) -> int:
                 gt_track.append((scan.stamp, scan.gt_pose))
             t2 = time.perf_counter()
             mapper.integrate(world, pose[:3, 3], args.steps)
-            maxima = mapper.trainer.stats.scan_max
+            maxima = mapper.stats.scan_max
             for key in sorted(set(scan_max) | set(maxima)):
                 scan_max.setdefault(key, [None] * n).append(maxima.get(key))
             timing["odometry_s"] += t2 - t1
@@ -150,7 +150,7 @@ def main(argv=None) -> int:
         if n == 0:
             raise ValueError(f"{args.sequence}: no scans read")
         t_final = time.perf_counter()
-        mapper.trainer.consolidate(args.final_steps, progress=lambda steps: tqdm(
+        mapper.consolidate(args.final_steps, progress=lambda steps: tqdm(
             steps, desc="final steps", unit="step", disable=len(steps) == 0))
         timing["final_s"] = time.perf_counter() - t_final
         t3 = time.perf_counter()
@@ -173,14 +173,14 @@ def main(argv=None) -> int:
     mapper.save_poses(args.out / "poses.txt")
     run = {
         "sequence": str(args.sequence), "poses": args.poses, "scans": n,
-        "timing": timing, "steps": mapper.trainer.stats.steps,
-        "steps_per_second": mapper.trainer.stats.steps_per_second(),
+        "timing": timing, "steps": mapper.stats.steps,
+        "steps_per_second": mapper.stats.steps_per_second(),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "peak_gpu_mb": _peak_gpu_mb(),
-        "octree_mb": mapper.trainer.field.octree.memory_bytes() / 2**20,
+        "memory_mb": {part: size / 2**20 for part, size in mapper.memory().items()},
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
         "scan_loss_max": scan_max,
-        "final_loss_max": mapper.trainer.stats.scan_max,
+        "final_loss_max": mapper.stats.scan_max,
         "settings": to_flat(cfg),
     }
     atomic.write_text(args.out / "run.json", json.dumps(run, indent=2) + "\n")

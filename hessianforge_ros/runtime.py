@@ -1,0 +1,40 @@
+"""Process and thread settings that the engine's speed depends on (CPU): memory reuse, denormals.
+
+* ``keep_freed_memory``: glibc hands large blocks (over 128 kB) back to the kernel when they are
+  freed, so every large temporary array of the next scan or step is fresh memory, faulted in page
+  by page (about 4 us a page here: 1 ns a byte). Raising the thresholds keeps freed blocks for
+  reuse: a scan's ray walk took 25 instead of 36 ms. The process then stays at its peak footprint
+  (which is what a robot must budget for anyway).
+* ``flush_denormals``: the decoder's softplus and its derivatives underflow to subnormal floats far
+  from the surface, and the CPU computes those up to 10x slower (softplus of one 2048 x 64 batch:
+  2.3 ms instead of 0.3 ms). Flushing them to zero changes values below 1e-38 only. The setting
+  is per thread: every thread that runs the field calls it (once; later calls are free).
+"""
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import torch
+
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_local = threading.local()
+
+
+def keep_freed_memory() -> bool:
+    """Keep freed memory in the process for reuse (glibc ``mallopt``); False where not glibc."""
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    # 32 MiB is glibc's largest mmap threshold; blocks above it still come from the kernel
+    return bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20) and mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+                and mallopt(_M_TOP_PAD, 64 << 20))
+
+
+def flush_denormals() -> None:
+    """Flush subnormal floats to zero in the calling thread (once per thread)."""
+    if not getattr(_local, "flushing", False):
+        torch.set_flush_denormal(True)
+        _local.flushing = True
