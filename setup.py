@@ -5,7 +5,7 @@ from setuptools import find_packages, setup
 
 PACKAGE = "hessianforge_ros"
 EXECUTABLES = {
-    "mapper": "hessianforge_ros.node:main",
+    "mapper": "hessianforge_ros.tools.mapper:main",
     "simulate": "hessianforge_ros.tools.simulate:main",
     "convert": "hessianforge_ros.tools.convert:main",
     "replay": "hessianforge_ros.tools.replay:main",

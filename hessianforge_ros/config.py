@@ -192,7 +192,16 @@ class NodeConfig:
     input_topic: str = _f("points", "PointCloud2 input topic (remappable)")
     map_frame: str = _f("map", "frame of the mesh, odometry and path")
     sensor_frame: str = _f("lidar", "child frame of the odometry")
-    queue_size: int = _f(4, "scans waiting for training; the oldest is dropped when full", min=1)
+    profile: str = _f("auto", "settings sized for the device: cpu (a few cores, the scan rate of a "
+                      "10 Hz LiDAR), paper (the paper's sizes, for a GPU), auto (paper with CUDA, "
+                      "else cpu); settings given explicitly override the profile's",
+                      choices=["auto", "cpu", "paper"])
+    max_in_flight: int = _f(8, "scans the front end may hold; a scan arriving beyond that is dropped "
+                            "(counted); the node thins scans long before", min=1)
+    min_share: float = _f(0.1, "smallest share of a scan's rays ingested when the front end falls "
+                          "behind (thinning)", min=0.0, max=1.0, min_exclusive=True)
+    shutdown_timeout: float = _f(15.0, "seconds a stop signal leaves for the scans in flight and the "
+                                 "final steps; the save follows", min=0.0)
     mesh_period: float = _f(2.0, "seconds between mesh publications", min=0.0, min_exclusive=True)
     status_period: float = _f(5.0, "seconds between status log lines", min=0.0, min_exclusive=True)
     marker_max_triangles: int = _f(65536, "triangles per mesh marker chunk", min=1)
@@ -219,6 +228,29 @@ class MapperConfig:
         if self.sampling.min_range >= self.sampling.max_range:
             raise ConfigError(f"sampling.min_range ({self.sampling.min_range}) must be below "
                               f"sampling.max_range ({self.sampling.max_range})")
+
+
+# Settings each device profile (node.profile) gives the node, beneath the user's own.
+PROFILES: dict[str, dict[str, Any]] = {
+    # the paper's sizes: the defaults above (a GPU trains them at a 10 Hz scan rate)
+    "paper": {},
+    # two CPU cores, one for the front end (odometry, ingestion), one for training: narrower MLPs
+    # and small batches (a step in about 75 ms), and as many rays a scan as training can use at
+    # 10 Hz (12k samples a scan, 120k/s, against the 25k/s that 12 steps of 2048 consume)
+    "cpu": {"decoder.hidden_dim": 64, "decoder.latent_dim": 16, "trainer.batch_size": 2048,
+            "loss.hessian_samples": 64, "sampling.rays_per_scan": 2000,
+            "trainer.steps_per_scan": 8, "trainer.final_steps": 400, "trainer.torch_threads": 1,
+            "node.mesh_period": 3.0},
+}
+
+
+def resolve_profile(name: str, cuda: bool) -> str:
+    """``node.profile`` -> the profile used: ``auto`` is paper with CUDA, cpu without."""
+    if name == "auto":
+        return "paper" if cuda else "cpu"
+    if name not in PROFILES:
+        raise ConfigError(f"node.profile: {name!r} is not one of {['auto', *PROFILES]}")
+    return name
 
 
 def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
@@ -322,6 +354,12 @@ def load_config(path: str | Path | None, node_name: str = "mapper",
         return config_from_flat(values)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}" if path is not None else str(exc)) from None
+
+
+def setting_help() -> dict[str, str]:
+    """``{"section.key": help text}`` of every setting."""
+    return {f"{section}.{f.name}": f.metadata["help"]
+            for section, cls in _sections().items() for f in dataclasses.fields(cls)}
 
 
 def describe() -> str:

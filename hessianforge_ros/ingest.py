@@ -40,6 +40,7 @@ class ScanUpdate:
     samples: Samples
     hits: int  # valid hits ingested
     rays: int  # rays drawn for training
+    share: float = 1.0  # of the scan's rays ingested (below 1: thinned)
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -110,7 +111,7 @@ class Ingestor:
         clock.tick("normals")
         samples = sample_rays(drawn, origin, sc, self.rng, incidence)
         clock.tick("samples")
-        return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), clock.seconds)
+        return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), share, clock.seconds)
 
     def memory_bytes(self) -> int:
         """Bytes of the hit map (points, keys, normal estimates) and its KD-tree's points."""

@@ -107,9 +107,10 @@ class Mapper:
         """One optimiser step (empty when there is nothing to train on)."""
         return self.trainer.step()
 
-    def consolidate(self, steps: int | None = None, progress=None) -> dict[str, float]:
+    def consolidate(self, steps: int | None = None, progress=None,
+                    deadline: float | None = None) -> dict[str, float]:
         """Final steps over the whole map at a decaying learning rate (``Trainer.consolidate``)."""
-        return self.trainer.consolidate(steps, progress)
+        return self.trainer.consolidate(steps, progress, deadline)
 
     def integrate(self, world_points: np.ndarray, origin: np.ndarray, steps: int | None = None) -> dict:
         """Ingest one posed scan, then ``steps`` (default trainer.steps_per_scan) optimiser steps;

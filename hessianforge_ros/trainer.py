@@ -290,7 +290,8 @@ class Trainer:
             group["lr"] = lr
         self.feature_optimizer.lr = lr
 
-    def consolidate(self, steps: int | None = None, progress=None) -> dict[str, float]:
+    def consolidate(self, steps: int | None = None, progress=None,
+                    deadline: float | None = None) -> dict[str, float]:
         """Final steps over the whole map once the scans are in (offline mapping, node shutdown).
 
         While scans arrive, Adam runs at a constant learning rate and part of every batch comes
@@ -298,8 +299,9 @@ class Trainer:
         place seen. These ``steps`` (default: trainer.final_steps) draw batches from the replay
         buffer alone and decay the learning rate by a cosine to ``final_lr_factor`` of its value,
         which averages that jitter out; the learning rate is restored afterwards, so mapping can
-        go on. ``progress``, if given, wraps the step range (e.g. tqdm). ``stats.scan_max`` then
-        holds the final steps' maxima, as it holds a scan's. Returns the last step's losses.
+        go on. ``progress``, if given, wraps the step range (e.g. tqdm); ``deadline`` (a
+        ``time.monotonic()`` value) ends them early. ``stats.scan_max`` then holds the final steps'
+        maxima, as it holds a scan's. Returns the last step's losses.
         """
         steps = self.cfg.trainer.final_steps if steps is None else steps
         lr0, end = self.cfg.trainer.learning_rate, self.cfg.trainer.final_lr_factor
@@ -308,6 +310,8 @@ class Trainer:
             self.stats.scan_max = {}
         try:
             for i in (progress or iter)(range(steps)):
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
                 cosine = 0.5 * (1.0 + math.cos(math.pi * i / max(1, steps - 1)))
                 self.set_learning_rate(lr0 * (end + (1.0 - end) * cosine))
                 losses = self.step(replay_only=True)

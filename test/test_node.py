@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hessianforge_ros.node import ScanQueue, Throttle, TrainingWorker
+from hessianforge_ros.workers import Throttle
 
 REPO = Path(__file__).resolve().parent.parent
 INSTALL = REPO / "install" / "hessianforge_ros"
 PACKAGE = "hessianforge_ros"
 EXECUTABLES = ("mapper", "simulate", "convert", "replay", "map", "evaluate")
-STATUS = re.compile(r"status: scans (\d+) received, (\d+) trained, (\d+) dropped, (\d+) malformed, "
-                    r"(\d+) failed, (\d+) queued")
+STATUS = re.compile(r"status: scans (\d+) received, (\d+) ingested \((\d+) thinned\), (\d+) dropped, "
+                    r"(\d+) malformed, (\d+) failed, (\d+) in flight")
 
 # CPU-small mapping settings, so that the end-to-end test takes about a minute on 2 shared cores
 # (the biharmonic term would make every step about 5 times dearer; the engine tests cover it).
@@ -42,7 +42,7 @@ SMALL_SETTINGS = {
     "sampling.rays_per_scan": 4000,
     "mesher.resolution": 0.2,
     "odometry.max_range": 50.0,
-    "node.queue_size": 16,
+    "node.profile": "cpu",
     "node.mesh_period": 2.0,
     "node.status_period": 1.0,
 }
@@ -52,20 +52,6 @@ DISCOVERY_SETTLE = 2.0  # s between the first match and the first scan
 
 
 # ---------------------------------------------------------------------------------- in-process
-
-
-def test_queue_drops_the_oldest_scan_when_full():
-    queue = ScanQueue(2)
-    assert [queue.put(k) for k in range(4)] == [False, False, True, True]
-    assert queue.dropped == 2 and len(queue) == 2
-    assert queue.get() == 2 and queue.get() == 3 and queue.get() is None
-    queue.put(4)
-    queue.close()
-    assert queue.get(timeout=5.0) == 4  # closing keeps what is queued
-    started = time.monotonic()
-    assert queue.get(timeout=5.0) is None and time.monotonic() - started < 1.0
-    with pytest.raises(ValueError):
-        ScanQueue(0)
 
 
 def test_throttle_admits_one_message_per_kind_and_period():
@@ -78,49 +64,6 @@ def test_throttle_admits_one_message_per_kind_and_period():
     assert throttle.admit("malformed") == (False, 0)
     now[0] = 5.5
     assert throttle.admit("malformed") == (True, 2)  # two held back in between
-
-
-class _FakeTrainer:
-    def __init__(self):
-        self.steps = 0
-
-    def step(self):
-        self.steps += 1
-        time.sleep(0.001)
-        return {"total": 1.0}
-
-
-class _FakeMapper:
-    def __init__(self, fail_on=()):
-        self.trainer = _FakeTrainer()
-        self.integrated = []
-        self.fail_on = fail_on
-
-    def integrate(self, world, origin):
-        if world in self.fail_on:
-            raise RuntimeError(f"bad scan {world}")
-        self.integrated.append(world)
-
-
-def test_training_worker_integrates_in_order_and_bounds_idle_refinement():
-    mapper, queue, errors = _FakeMapper(fail_on=(2,)), ScanQueue(8), []
-    worker = TrainingWorker(mapper, queue, steps_per_scan=3, on_error=errors.append)
-    worker.start()
-    try:
-        for k in range(4):
-            queue.put((k, None))
-        deadline = time.monotonic() + 10.0
-        while worker.idle_steps < 9 and time.monotonic() < deadline:  # 3 good scans x 3 steps
-            time.sleep(0.01)
-        time.sleep(0.1)
-        assert mapper.integrated == [0, 1, 3]
-        assert worker.trained == 3 and worker.failed == 1 and "bad scan 2" in str(errors[0])
-        assert worker.idle_steps == 9 == mapper.trainer.steps  # the budget, then it rests
-        queue.put((5, None))
-        queue.put((6, None))
-    finally:
-        assert worker.finish(timeout=10.0)
-    assert mapper.integrated[-2:] == [5, 6]  # what was queued at shutdown is still integrated
 
 
 # ---------------------------------------------------------------------------------- installed
@@ -430,14 +373,14 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
             status = _status(run.log)
             if status is None:
                 return False
-            received, trained, dropped, malformed, failed, queued = status
-            return received == len(order) and trained + dropped + malformed + failed == received
+            received, ingested, thinned, dropped, malformed, failed, in_flight = status
+            return received == len(order) and ingested + dropped + malformed + failed == received
 
         run.spin_until(settled, 150.0, lambda: (
             f"all {len(order)} clouds to be received and processed (odometry of the scans "
             f"{[round(o.header.stamp.sec + o.header.stamp.nanosec * 1e-9 - base, 1) for o in odometry]})"))
-        received, trained, dropped, malformed, failed, queued = _status(run.log)
-        assert (trained, malformed, failed, dropped) == (SCANS, len(broken), 0, 0), _status(run.log)
+        received, ingested, thinned, dropped, malformed, failed, in_flight = _status(run.log)
+        assert (ingested, malformed, failed, dropped) == (SCANS, len(broken), 0, 0), _status(run.log)
         text = run.text()
         assert "malformed PointCloud2 skipped" in text and "missing field(s) x" in text
 

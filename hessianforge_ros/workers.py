@@ -1,0 +1,305 @@
+"""The node's plumbing, free of ROS: the front-end process, the pacing of thinning, the training
+thread, and throttled warnings.
+
+On two cores the scan side and training each need one: the front end (KISS-ICP and preparing a
+scan's update, about 60-90 ms a 124k-point scan) and training (a step every 70-80 ms). As threads
+of one process they stole each other's interpreter lock: measured at 10 Hz, the front end's time
+per scan doubled and training fell from 13 to 7 steps/s. So the front end runs in a process of its
+own (``FrontEndProcess``); the node's process keeps the field, trains, meshes and answers services.
+"""
+from __future__ import annotations
+
+import collections
+import multiprocessing
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+from .config import MapperConfig, config_from_flat, to_flat
+
+WARN_PERIOD_S = 5.0  # one warning per kind of problem per this many seconds
+
+
+class Throttle:
+    """Lets one message of each kind through per ``period`` seconds and counts the rest."""
+
+    def __init__(self, period: float = WARN_PERIOD_S, clock=time.monotonic):
+        self.period = period
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._held: collections.Counter = collections.Counter()
+        self._lock = threading.Lock()
+
+    def admit(self, kind: str) -> tuple[bool, int]:
+        """(emit now?, messages of this kind held back since the last one emitted)."""
+        now = self._clock()
+        with self._lock:
+            last = self._last.get(kind)
+            if last is not None and now - last < self.period:
+                self._held[kind] += 1
+                return False, 0
+            self._last[kind] = now
+            return True, self._held.pop(kind, 0)
+
+
+# ---------------------------------------------------------------------------------- front end
+
+
+def _serve(conn, settings: dict, use_odometry: bool) -> None:  # pragma: no cover (child process)
+    """The front-end process: scans in, poses and updates out, in order; also state requests."""
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(name, "1")  # one core: the other one trains
+    import numpy as np
+    import torch
+
+    from .front_end import FrontEnd
+    from .runtime import keep_freed_memory
+
+    torch.set_num_threads(1)
+    keep_freed_memory()
+    front = FrontEnd(config_from_flat(settings), use_odometry)
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        kind = message[0]
+        try:
+            if kind == "scan":
+                _, scan_id, points, times, stamp, share = message
+                started = time.perf_counter()
+                pose_time, pose, world = front.register(points, times, stamp)
+                odometry_s = time.perf_counter() - started
+                if not np.isfinite(pose).all():
+                    raise ValueError("the estimated pose is not finite")
+                if len(world) == 0:
+                    raise ValueError("no point within the odometry range")
+                conn.send(("pose", scan_id, pose_time, pose, odometry_s))
+                update = front.prepare(world, pose[:3, 3], share)
+                update.seconds["odometry"] = odometry_s
+                conn.send(("update", scan_id, update, front.memory_bytes()))
+            elif kind == "state":
+                conn.send(("reply", front.state()))
+            elif kind == "load":
+                front.load_state(message[1])
+                if message[2] is not None:
+                    front.resume_at(message[2])
+                conn.send(("reply", None))
+        except Exception as exc:  # a bad scan must not end the front end
+            text = f"{type(exc).__name__}: {exc}"
+            conn.send(("failed", message[1], text) if kind == "scan" else ("reply", RuntimeError(text)))
+
+
+@dataclass
+class PoseResult:
+    scan_id: int
+    pose_time: float  # s
+    pose: object  # (4,4) T_world_lidar
+    seconds: float  # odometry time
+
+
+@dataclass
+class UpdateResult:
+    scan_id: int
+    update: object  # ingest.ScanUpdate
+
+
+@dataclass
+class Failure:
+    scan_id: int
+    reason: str
+
+
+class FrontEndProcess:
+    """A ``front_end.FrontEnd`` in a child process (spawned: no state of this one is inherited).
+
+    ``submit`` never blocks for long (the scan is written to a pipe); a reader thread turns what
+    comes back into ``PoseResult``, ``UpdateResult`` and ``Failure`` items on ``results``, in scan
+    order. ``state``, ``load_state`` and ``resume_at`` are answered after the scans submitted before
+    them. ``in_flight`` counts the scans submitted and not yet done (updated or failed).
+    """
+
+    def __init__(self, cfg: MapperConfig, use_odometry: bool = True):
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_serve, args=(child, to_flat(cfg), use_odometry),
+                                    name="front end", daemon=True)
+        self._process.start()
+        child.close()
+        self.results: queue.Queue = queue.Queue()
+        self._replies: queue.Queue = queue.Queue()
+        self._send_lock = threading.Lock()
+        self._count_lock = threading.Lock()
+        self.in_flight = 0
+        self._memory = 0
+        self.alive = True
+        self._reader = threading.Thread(target=self._read, name="front end reader", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                message = self._conn.recv()
+            except (EOFError, OSError):
+                self.alive = False
+                self._replies.put(RuntimeError("the front-end process ended"))
+                self.results.put(None)
+                return
+            kind = message[0]
+            if kind == "pose":
+                self.results.put(PoseResult(*message[1:]))
+            elif kind == "update":
+                self._memory = message[3]
+                self._done()
+                self.results.put(UpdateResult(message[1], message[2]))
+            elif kind == "failed":
+                self._done()
+                self.results.put(Failure(message[1], message[2]))
+            elif kind == "reply":
+                self._replies.put(message[1])
+
+    def _done(self) -> None:
+        with self._count_lock:
+            self.in_flight -= 1
+
+    def _send(self, message) -> None:
+        if not self.alive:
+            raise RuntimeError("the front-end process is not running")
+        with self._send_lock:
+            self._conn.send(message)
+
+    def submit(self, scan_id: int, points, times, stamp: float, share: float = 1.0) -> None:
+        """Queue a scan (points (N,3) sensor frame, per-point times (N,) or None, stamp s)."""
+        with self._count_lock:
+            self.in_flight += 1
+        try:
+            self._send(("scan", scan_id, points, times, stamp, share))
+        except Exception:
+            self._done()
+            raise
+
+    def _call(self, message, timeout: float):
+        self._send(message)
+        try:
+            reply = self._replies.get(timeout=timeout)
+        except queue.Empty:
+            raise TimeoutError(f"the front end did not answer within {timeout:.0f} s") from None
+        if isinstance(reply, Exception):
+            raise reply
+        return reply
+
+    def state(self, timeout: float = 60.0) -> dict:
+        """The front end's state for a checkpoint (after the scans submitted so far)."""
+        return self._call(("state",), timeout)
+
+    def load_state(self, state: dict, timeout: float = 60.0) -> None:
+        self._call(("load", state, None), timeout)
+
+    def resume_at(self, pose, timeout: float = 60.0) -> None:
+        self._call(("load", {}, pose), timeout)
+
+    def memory_bytes(self) -> int:
+        """The front end's memory as of its last update (its hit map)."""
+        return self._memory
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the process (it finishes the scan at hand); killed after ``timeout`` s."""
+        try:
+            self._send(None)
+        except Exception:
+            pass
+        self._process.join(timeout)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(1.0)
+        self.alive = False
+
+
+class Pacer:
+    """The share of a scan's rays to ingest, so that the front end keeps up with the sensor.
+
+    After each scan the front end's busy time is compared with the time between scans: above
+    ``target`` of it the share shrinks in proportion, below it grows back (never above 1 or below
+    ``min_share``); a scan that arrives while two are still in flight halves it at once.
+    """
+
+    def __init__(self, target: float = 0.85, min_share: float = 0.1):
+        self.target, self.min_share = target, min_share
+        self.share = 1.0
+        self._period: float | None = None
+        self._last_arrival: float | None = None
+        self._lock = threading.Lock()
+
+    def arrived(self, in_flight: int, now: float | None = None) -> float:
+        """A scan arrived (``in_flight`` scans still with the front end): the share to ingest it at."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if self._last_arrival is not None:
+                gap = now - self._last_arrival
+                self._period = gap if self._period is None else 0.8 * self._period + 0.2 * gap
+            self._last_arrival = now
+            if in_flight >= 2:
+                self.share = max(self.min_share, 0.5 * self.share)
+            return self.share
+
+    def finished(self, seconds: float) -> None:
+        """The front end spent ``seconds`` on a scan at the current share."""
+        with self._lock:
+            if self._period is None or self._period <= 0:
+                return
+            load = seconds / self._period
+            factor = (self.target / max(load, 1e-6)) ** 0.5  # halfway there each scan
+            self.share = min(1.0, max(self.min_share, self.share * min(factor, 1.25)))
+
+
+# ---------------------------------------------------------------------------------- training
+
+
+class TrainingWorker(threading.Thread):
+    """Optimiser steps on the replay buffer: continuously while scans come in, and after they stop
+    until the node has run ``steps_per_scan`` steps for every scan ingested (the offline
+    schedule's total); then it rests until the next scan."""
+
+    def __init__(self, mapper, steps_per_scan: int, on_error):
+        super().__init__(name="training", daemon=True)
+        self.mapper = mapper
+        self.steps_per_scan = steps_per_scan
+        self.on_error = on_error  # called with the exception of a failed step
+        self.steps = 0
+        self.failed = 0
+        self._budget = 0
+        self._wake = threading.Event()
+        self._halt = threading.Event()
+
+    def scans_added(self, count: int = 1) -> None:
+        """``count`` scans joined the map: that many more scans' worth of steps."""
+        self._budget += count * self.steps_per_scan
+        self._wake.set()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            if self._budget <= 0:
+                self._wake.wait(0.5)
+                self._wake.clear()
+                continue
+            try:
+                if not self.mapper.step():
+                    self._budget = 0  # nothing to train on yet
+                    continue
+                self.steps += 1
+                self._budget -= 1
+            except Exception as exc:  # a failed step must not end training
+                self.failed += 1
+                self.on_error(exc)
+                self._budget = max(0, self._budget - 1)
+
+    def stop(self, timeout: float | None = None) -> bool:
+        """Stop after the step at hand. True when stopped."""
+        self._halt.set()
+        self._wake.set()
+        self.join(timeout)
+        return not self.is_alive()
