@@ -40,7 +40,7 @@ RESOLVED_RATIO = 9.0  # middle / smallest eigenvalue below this: the normal is n
 # percentile of the cosine error on ground 10-20 m out from 0.026 to 0.006)
 PLANE_RATIO = 0.05  # smallest / sum of eigenvalues above this: the neighbourhood is not a plane
 REFRESH_RANGE = 0.5  # estimate again when a ray reaches a voxel from this share of the range or less
-SUPPORT_REBUILD_SCANS = 5  # the hit map's KD-tree is rebuilt at most this many scans apart
+SUPPORT_REBUILD_SCANS = 10  # the hit map's KD-tree is rebuilt at most this many scans apart
 PRUNE_SHARE = 0.1  # the hit map drops points beyond its radius when the sensor moved this share of it
 
 
@@ -155,28 +155,40 @@ def incidence_cosines(points: np.ndarray, origin: np.ndarray, k: int, floor: flo
 
 class HitMap:
     """Hits of earlier scans for the neighbour search, one point per cubic voxel (the first seen),
-    kept within ``radius`` of the latest sensor position, in voxel-key order; each voxel also
-    holds the normal estimated there (see :class:`ScanNormals`).
+    kept within ``radius`` of the latest sensor position; each voxel also holds the normal
+    estimated there (see :class:`ScanNormals`).
+
+    Points and estimates are stored in insertion order (``points``, ``normals``, ``normal_valid``,
+    ``normal_range``, rows of one table); ``keys`` holds the voxel keys sorted, with each one's row,
+    so a scan's new voxels cost a merge of two integer arrays, not of the whole table.
 
     Args: voxel edge (m); radius (m).
     """
 
     _BITS = 21  # per axis: keys are unique over +-2**20 voxels
+    _COLUMNS = (("points", (3,), np.float64, 0.0), ("normals", (3,), np.float32, 0.0),
+                ("normal_valid", (), bool, False), ("normal_range", (), np.float32, np.inf),
+                ("_key_of_row", (), np.int64, 0))
 
     def __init__(self, voxel: float, radius: float):
         if voxel <= 0.0 or radius <= 0.0:
             raise ValueError(f"HitMap needs a positive voxel and radius, got {voxel} and {radius}")
         self.voxel = float(voxel)
         self.radius = float(radius)
-        self.points = np.zeros((0, 3))  # (M,3) m, world frame
-        self.keys = np.zeros(0, dtype=np.int64)  # (M,) packed voxel keys of points, ascending
-        self.normals = np.zeros((0, 3), dtype=np.float32)  # (M,3) the voxel's normal estimate
-        self.normal_valid = np.zeros(0, dtype=bool)  # (M,) the estimate found a plane
-        self.normal_range = np.zeros(0, dtype=np.float32)  # (M,) m, range it was made from (inf: none)
+        self.rows = 0
+        self._table = {name: np.full((0, *shape), fill, dtype=dtype) for name, shape, dtype, fill in self._COLUMNS}
+        self.keys = np.zeros(0, dtype=np.int64)  # (M,) voxel keys, ascending
+        self._rows = np.zeros(0, dtype=np.int64)  # (M,) the row of each of keys
         self._pruned_at: np.ndarray | None = None  # sensor position (3,) at the last pruning
 
     def __len__(self) -> int:
-        return int(self.keys.size)
+        return self.rows
+
+    def __getattr__(self, name):  # the table's columns, rows in use only
+        table = self.__dict__.get("_table")
+        if table is not None and name in table:
+            return table[name][: self.rows]
+        raise AttributeError(name)
 
     def key(self, points: np.ndarray) -> np.ndarray:
         """(N,3) m -> (N,) int64 voxel keys."""
@@ -187,11 +199,11 @@ class HitMap:
         return (cell[:, 0] << (2 * self._BITS)) | (cell[:, 1] << self._BITS) | cell[:, 2]
 
     def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(K,) voxel keys -> (positions (K,) in the map, found (K,) bool)."""
-        if len(self) == 0:
+        """(K,) voxel keys -> (rows (K,) of the table, meaningful where found, found (K,) bool)."""
+        if self.rows == 0:
             return np.zeros(keys.shape, dtype=np.int64), np.zeros(keys.shape, dtype=bool)
-        pos = np.minimum(np.searchsorted(self.keys, keys), len(self) - 1)
-        return pos, self.keys[pos] == keys
+        pos = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+        return self._rows[pos], self.keys[pos] == keys
 
     def add(self, points: np.ndarray, origin: np.ndarray, finite: bool = False) -> None:
         """Insert a scan's hits (N,3) m into voxels not yet taken (non-finite rows are skipped;
@@ -203,10 +215,8 @@ class HitMap:
             points = points[np.isfinite(points).all(axis=1)]
         first = first_per_cube(points, self.voxel)  # one point per voxel, the first
         keys = self.key(points[first])
-        order = np.argsort(keys)
-        keys, first = keys[order], first[order]
         new = ~self.find(keys)[1]
-        self._merge(keys[new], points[first[new]])
+        self._append(keys[new], points[first[new]])
         origin = np.asarray(origin, dtype=np.float64).reshape(3)
         if self._pruned_at is None or np.linalg.norm(origin - self._pruned_at) > PRUNE_SHARE * self.radius:
             self._pruned_at = origin
@@ -214,30 +224,49 @@ class HitMap:
             if not near.all():
                 self._keep(near)
 
-    def _merge(self, keys: np.ndarray, points: np.ndarray) -> None:
-        """Insert absent, sorted voxel ``keys`` (K,) with their points (K,3) (no estimates)."""
+    def _append(self, keys: np.ndarray, points: np.ndarray) -> None:
+        """Add absent, distinct voxel ``keys`` (K,) with their points (K,3) (no estimates yet)."""
         m = keys.size
         if m == 0:
             return
-        at = np.searchsorted(self.keys, keys)
-        for name, new in (("keys", keys), ("points", points),
-                          ("normals", np.zeros((m, 3), dtype=np.float32)),
-                          ("normal_valid", np.zeros(m, dtype=bool)),
-                          ("normal_range", np.full(m, np.inf, dtype=np.float32))):
-            setattr(self, name, np.insert(getattr(self, name), at, new, axis=0))
+        start, end = self.rows, self.rows + m
+        for name, shape, dtype, fill in self._COLUMNS:
+            column = self._table[name]
+            if end > column.shape[0]:
+                grown = np.full((max(2 * column.shape[0], end, 1024), *shape), fill, dtype=dtype)
+                grown[:start] = column[:start]
+                self._table[name] = column = grown
+            column[start:end] = fill
+        self._table["points"][start:end] = points
+        self._table["_key_of_row"][start:end] = keys
+        self.rows = end
+        order = np.argsort(keys)
+        at = np.searchsorted(self.keys, keys[order])
+        self.keys = np.insert(self.keys, at, keys[order])
+        self._rows = np.insert(self._rows, at, start + order)
 
     def _keep(self, mask: np.ndarray) -> None:
-        for name in ("keys", "points", "normals", "normal_valid", "normal_range"):
-            setattr(self, name, getattr(self, name)[mask])
+        """Keep the rows where ``mask`` (rows,) (order kept)."""
+        kept = {name: self._table[name][: self.rows][mask] for name, _, _, _ in self._COLUMNS}
+        self._table, self.rows = kept, int(mask.sum())
+        order = np.argsort(kept["_key_of_row"])
+        self.keys, self._rows = kept["_key_of_row"][order], order
 
     def load(self, points: np.ndarray) -> None:
         """Replace the map by ``points`` (M,3) m, e.g. a checkpoint's; of several points in one voxel
-        the first is kept (the next ``add`` applies the radius); no normal estimates."""
+        the first is kept, the order kept (the next ``add`` applies the radius); no estimates."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         points = points[np.isfinite(points).all(axis=1)]
-        keys, first = np.unique(self.key(points), return_index=True)
         self.__init__(self.voxel, self.radius)
-        self._merge(keys, points[first])
+        first = first_per_cube(points, self.voxel)
+        self._append(self.key(points[first]), points[first])
+
+    def set_normals(self, rows: np.ndarray, normals: np.ndarray, valid: np.ndarray,
+                    ranges: np.ndarray) -> None:
+        """Store the estimates of ``rows`` (K,): normals (K,3), valid (K,), ranges (K,) m."""
+        self._table["normals"][rows] = normals
+        self._table["normal_valid"][rows] = valid
+        self._table["normal_range"][rows] = ranges
 
 
 class ScanNormals:
@@ -268,11 +297,11 @@ class ScanNormals:
         redo = np.ones(len(query), dtype=bool)
         if self.map is not None:
             keys = self.map.key(query)
-            pos, found = self.map.find(keys)
+            rows, found = self.map.find(keys)
             if len(self.map):
-                normals[found] = self.map.normals[pos[found]]
-                valid[found] = self.map.normal_valid[pos[found]]
-                redo = ~found | (rng <= REFRESH_RANGE * self.map.normal_range[pos])
+                normals[found] = self.map.normals[rows[found]]
+                valid[found] = self.map.normal_valid[rows[found]]
+                redo = ~found | (rng <= REFRESH_RANGE * self.map.normal_range[rows])
         todo = np.flatnonzero(redo)
         self.estimated = int(todo.size)
         if todo.size and cloud.shape[0] >= 3:
@@ -287,9 +316,7 @@ class ScanNormals:
             self.map.add(cloud, origin, finite=True)
             if todo.size:  # keep the new estimates in their voxels (every queried voxel exists now)
                 at, _ = self.map.find(keys[todo])
-                self.map.normals[at] = normals[todo]
-                self.map.normal_valid[at] = valid[todo]
-                self.map.normal_range[at] = rng[todo]
+                self.map.set_normals(at, normals[todo], valid[todo], rng[todo])
             self._support_age += 1
         return cos
 
@@ -299,9 +326,8 @@ class ScanNormals:
         and the hit map's KD-tree points and age (``support``, ``support_age``)."""
         self.map.load(state["hit_map"])
         if state.get("hit_map_normals") is not None and len(state["hit_map_normals"]) == len(self.map):
-            self.map.normals = np.asarray(state["hit_map_normals"], dtype=np.float32)
-            self.map.normal_valid = np.asarray(state["hit_map_normal_valid"], dtype=bool)
-            self.map.normal_range = np.asarray(state["hit_map_normal_range"], dtype=np.float32)
+            self.map.set_normals(np.arange(len(self.map)), state["hit_map_normals"],
+                                 state["hit_map_normal_valid"], state["hit_map_normal_range"])
         support = state.get("support")
         self._support = None if support is None else (support, _tree(support))
         self._support_age = int(state.get("support_age", 0))

@@ -69,7 +69,8 @@ class CellKeys:
         return np.sort(morton.encode_array(self.unpack(morton.sorted_unique(keys))))
 
 
-RECENT = 4096  # keys the kernels remember, to skip the repeats of neighbouring rays
+RECENT = 1 << 18  # keys the kernels remember (2 MB), to skip the repeats of neighbouring rays: the sorts
+# that follow then order 2-3x fewer keys (a street scan's leaves: 27 -> 20 ms against 4096)
 
 
 @numba.njit(cache=True, nogil=True)
