@@ -203,3 +203,13 @@ def ray_cells(hits: np.ndarray, origin: np.ndarray, before: float, after: float,
     n = _walk(hits, np.asarray(origin, dtype=np.float64).reshape(3), float(before), float(after),
               float(cell), layout.low, np.array(layout.shifts, dtype=np.int64), out)
     return out[:n]
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel here, on a few points, so that the
+    first scan is not the one that pays for it (about a second)."""
+    points = np.array([[1.0, 0.0, 0.0], [1.0, 0.05, 0.0], [2.0, 1.0, 0.5]])
+    layout = CellKeys(np.array([-10, -10, -10]), np.array([10, 10, 10]))
+    first_per_cube(points, 0.05)
+    moved_keys(points, 0.1, 0.2, layout)
+    ray_cells(points, np.zeros(3), 0.4, 0.2, 0.2, layout)

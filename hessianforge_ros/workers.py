@@ -55,11 +55,13 @@ def _serve(conn, settings: dict, use_odometry: bool) -> None:  # pragma: no cove
     import torch
 
     from .front_end import FrontEnd
+    from .raycast import warm_up
     from .runtime import keep_freed_memory
 
     torch.set_num_threads(1)
     keep_freed_memory()
     front = FrontEnd(config_from_flat(settings), use_odometry)
+    warm_up()
     while True:
         try:
             message = conn.recv()
@@ -223,9 +225,12 @@ class Pacer:
     """The share of a scan's rays to ingest, so that the front end keeps up with the sensor.
 
     After each scan the front end's busy time is compared with the time between scans: above
-    ``target`` of it the share shrinks in proportion, below it grows back (never above 1 or below
-    ``min_share``); a scan that arrives while two are still in flight halves it at once.
+    ``target`` of it the share shrinks, below it grows back, halfway to the share that would meet
+    the target each scan (never above 1 or below ``min_share``); a scan that arrives while
+    ``BACKLOG`` are still in flight cuts it by 30 % at once.
     """
+
+    BACKLOG = 3
 
     def __init__(self, target: float = 0.85, min_share: float = 0.1):
         self.target, self.min_share = target, min_share
@@ -242,8 +247,8 @@ class Pacer:
                 gap = now - self._last_arrival
                 self._period = gap if self._period is None else 0.8 * self._period + 0.2 * gap
             self._last_arrival = now
-            if in_flight >= 2:
-                self.share = max(self.min_share, 0.5 * self.share)
+            if in_flight >= self.BACKLOG:
+                self.share = max(self.min_share, 0.7 * self.share)
             return self.share
 
     def finished(self, seconds: float) -> None:

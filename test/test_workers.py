@@ -1,0 +1,131 @@
+"""The node's plumbing without ROS: throttled warnings, thinning, the training thread, the
+front-end process."""
+import time
+
+import numpy as np
+
+import scenes
+from hessianforge_ros.config import config_from_flat
+from hessianforge_ros.workers import (Failure, FrontEndProcess, Pacer, PoseResult, Throttle,
+                                      TrainingWorker, UpdateResult)
+
+
+def test_throttle_admits_one_message_per_kind_and_period():
+    now = [0.0]
+    throttle = Throttle(period=5.0, clock=lambda: now[0])
+    assert throttle.admit("malformed") == (True, 0)
+    assert throttle.admit("malformed") == (False, 0)
+    assert throttle.admit("odometry") == (True, 0)  # kinds are independent
+    now[0] = 4.0
+    assert throttle.admit("malformed") == (False, 0)
+    now[0] = 5.5
+    assert throttle.admit("malformed") == (True, 2)  # two held back in between
+
+
+def test_pacer_thins_a_slow_front_end_and_recovers_when_it_keeps_up():
+    pacer, t = Pacer(target=0.8, min_share=0.1), 0.0
+    for _ in range(20):  # scans every 0.1 s; the front end needs 0.16 s at full share
+        pacer.arrived(in_flight=1, now=t)
+        pacer.finished(0.05 + 0.11 * pacer.share)
+        t += 0.1
+    assert 0.2 < pacer.share < 0.35  # 0.05 + 0.11 s = 0.08 s at a share of 0.27
+    for _ in range(30):  # the front end got fast
+        pacer.arrived(in_flight=0, now=t)
+        pacer.finished(0.02)
+        t += 0.1
+    assert pacer.share == 1.0
+    for _ in range(20):  # a backlog: always three scans in flight
+        pacer.arrived(in_flight=3, now=t)
+        t += 0.1
+    assert pacer.share == 0.1  # never below the floor
+
+
+class _FakeMapper:
+    def __init__(self, fail_every=0):
+        self.steps, self.fail_every, self.data = 0, fail_every, True
+
+    def step(self):
+        if not self.data:
+            return {}
+        self.steps += 1
+        time.sleep(0.001)
+        if self.fail_every and self.steps % self.fail_every == 0:
+            raise RuntimeError(f"bad step {self.steps}")
+        return {"total": 1.0}
+
+
+def _wait(condition, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_training_worker_runs_the_steps_scans_earn_then_rests():
+    mapper, errors = _FakeMapper(fail_every=4), []
+    worker = TrainingWorker(mapper, steps_per_scan=3, on_error=errors.append)
+    worker.start()
+    try:
+        worker.scans_added(2)
+        assert _wait(lambda: mapper.steps == 6)
+        time.sleep(0.1)
+        assert mapper.steps == 6  # the budget, then it rests
+        assert worker.steps == 5 and worker.failed == 1 and "bad step 4" in str(errors[0])
+        worker.scans_added()
+        assert _wait(lambda: mapper.steps == 9)
+    finally:
+        assert worker.stop(timeout=10.0)
+
+
+def test_training_worker_waits_while_there_is_nothing_to_train_on():
+    mapper = _FakeMapper()
+    mapper.data = False
+    worker = TrainingWorker(mapper, steps_per_scan=5, on_error=print)
+    worker.start()
+    try:
+        worker.scans_added()
+        time.sleep(0.2)
+        assert mapper.steps == 0 and worker.steps == 0
+        mapper.data = True
+        worker.scans_added()
+        assert _wait(lambda: worker.steps == 5)
+    finally:
+        assert worker.stop(timeout=10.0)
+
+
+def _results(front, count, timeout=120.0):
+    items, deadline = [], time.monotonic() + timeout
+    while len(items) < count:
+        item = front.results.get(timeout=max(0.1, deadline - time.monotonic()))
+        assert item is not None, "the front-end process ended"
+        items.append(item)
+    return items
+
+
+def test_front_end_process_poses_and_prepares_scans_in_order_and_survives_a_bad_one():
+    cfg = config_from_flat({"sampling.rays_per_scan": 500, "odometry.max_range": 30.0})
+    rng = np.random.default_rng(0)
+    origins = [np.array([x, -1.0, 1.5]) for x in (-2.0, -1.8, -1.6)]
+    scans = [scenes.scan(o, noise=0.01, rng=rng, max_range=12.0)[0] - o for o in origins]
+    front = FrontEndProcess(cfg)
+    try:
+        front.submit(0, scans[0].astype(np.float32), None, 0.0)
+        front.submit(1, np.full((10, 3), np.nan, np.float32), None, 0.1)  # nothing usable
+        front.submit(2, scans[1].astype(np.float32), None, 0.2, share=0.5)
+        items = _results(front, 5)
+        kinds = [(type(i).__name__, i.scan_id) for i in items]
+        assert kinds == [("PoseResult", 0), ("UpdateResult", 0), ("Failure", 1),
+                         ("PoseResult", 2), ("UpdateResult", 2)], kinds
+        assert isinstance(items[2], Failure) and items[2].reason
+        np.testing.assert_allclose(items[0].pose, np.eye(4), atol=1e-9)  # the first scan's frame
+        updates = [i.update for i in items if isinstance(i, UpdateResult)]
+        assert updates[0].share == 1.0 and updates[1].share == 0.5
+        assert len(updates[0].leaves) > 100 and len(updates[0].samples) > 0
+        assert updates[1].rays == 250  # half of rays_per_scan
+        assert front.in_flight == 0
+        state = front.state()
+        assert len(state["hit_map"]) > 0
+        assert front.memory_bytes() > 0
+    finally:
+        front.close()
+    assert not front.alive
