@@ -72,6 +72,9 @@ class DecoderConfig:
 @dataclass
 class SamplingConfig:
     rays_per_scan: int = _f(20000, "rays drawn from each scan for training", min=1)
+    ray_stratum: float = _f(0.0, "rays are drawn from one hit per cube of this edge (m), so that they "
+                            "spread over the surface seen rather than crowd near the sensor; 0: "
+                            "drawn from all hits", min=0.0)
     surface_samples: int = _f(4, "samples per ray around the hit", min=0, max=64)
     free_samples: int = _f(2, "samples per ray between sensor and hit", min=0, max=64)
     surface_sigma: float = _f(0.1, "std of the surface samples along the ray (m)", min=0.0,
@@ -185,6 +188,8 @@ class OdometryConfig:
     min_range: float = _f(0.0, "KISS-ICP min range (m)", min=0.0)
     voxel_size: float = _f(0.0, "KISS-ICP voxel size (m); 0 derives it from max_range", min=0.0)
     deskew: bool = _f(True, "motion-compensate with per-point times when the cloud has them")
+    threads: int = _f(1, "KISS-ICP registration threads (0: all cores); with training on the other "
+                      "core, two threads waited on each other: 32 -> 77 ms a scan", min=0)
 
 
 @dataclass
@@ -235,10 +240,12 @@ PROFILES: dict[str, dict[str, Any]] = {
     # the paper's sizes: the defaults above (a GPU trains them at a 10 Hz scan rate)
     "paper": {},
     # two CPU cores, one for the front end (odometry, ingestion), one for training: narrower MLPs
-    # and small batches (a step in about 75 ms), and as many rays a scan as training can use at
-    # 10 Hz (12k samples a scan, 120k/s, against the 25k/s that 12 steps of 2048 consume)
+    # and small batches (a step in about 75 ms); rays drawn one per leaf-sized cube of hits, so
+    # that they spread over all the surface seen (on the demo street, 2000 rays a scan: F 49.8 ->
+    # 64.0 %, recall 33.9 -> 49.1 %), 4000 of them (F 72.7 %); far more than training consumes
+    # at 10 Hz (24k samples a scan against ~2.5k a step), which is what coverage needs
     "cpu": {"decoder.hidden_dim": 64, "decoder.latent_dim": 16, "trainer.batch_size": 2048,
-            "loss.hessian_samples": 64, "sampling.rays_per_scan": 2000,
+            "loss.hessian_samples": 64, "sampling.rays_per_scan": 4000, "sampling.ray_stratum": 0.2,
             "trainer.steps_per_scan": 8, "trainer.final_steps": 400, "trainer.torch_threads": 1,
             "node.mesh_period": 3.0},
 }

@@ -16,7 +16,7 @@ Leaves are found by walking rays cell by cell (``raycast.ray_cells``). Rays whos
 cube run within its edge of each other and cross the same leaves but for slivers, so one ray per
 cube is walked (``scan_leaves``).
 
-A ``share`` below 1 thins the scan: that share of its rays is ingested (all parts above), the
+A ``share`` below 1 thins the scan (fewer rays drawn, below a half also fewer hits walked), the
 node's way to keep up when ingestion falls behind, instead of dropping scans.
 """
 from __future__ import annotations
@@ -94,19 +94,26 @@ class Ingestor:
     # ------------------------------------------------------------------ the scan alone
     def prepare(self, points_world: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:
         """Leaves, marks and samples of a posed scan: points_world (N,3) m, origin (3,) m; ``share``
-        in (0, 1] of its rays ingested."""
+        in (0, 1] of the scan ingested (thinning): ``share`` of the rays drawn for training, and
+        ``min(1, 2 share)`` of the hits for the leaves and marks (the rays drawn cost the most;
+        the leaves are the map's coverage)."""
         clock = _Clock()
         sc = self.cfg.sampling
         points = np.asarray(points_world, dtype=np.float32)
         origin = np.asarray(origin, dtype=np.float64).reshape(3)
         hits = points[valid_rays(points, origin, sc)]
-        if share < 1.0:
-            hits = hits[pick_rays(len(hits), max(1, int(round(share * len(hits)))), self.rng)]
+        if 2.0 * share < 1.0:
+            hits = hits[pick_rays(len(hits), max(1, int(round(2.0 * share * len(hits)))), self.rng)]
         traced = hits[first_per_cube(hits, 0.25 * self.leaf)]
         clock.tick("select")
         leaves, seen = scan_leaves(traced, origin, self.leaf, sc.surface_sigma, self.depth, self.margin)
         clock.tick("leaves")
-        drawn = hits[pick_rays(len(hits), max(1, int(round(share * sc.rays_per_scan))), self.rng)]
+        wanted = max(1, int(round(share * sc.rays_per_scan)))
+        if sc.ray_stratum > 0:  # one hit per cube drawn first: rays spread over the surface seen
+            pool = traced[first_per_cube(traced, sc.ray_stratum)]
+            drawn = pool[pick_rays(len(pool), wanted, self.rng)]
+        else:
+            drawn = hits[pick_rays(len(hits), wanted, self.rng)]
         incidence = self.normals.cosines(drawn, origin, traced) if self.normals is not None else None
         clock.tick("normals")
         samples = sample_rays(drawn, origin, sc, self.rng, incidence)

@@ -570,6 +570,24 @@ def evaluate_mesh(pred: trimesh.Trimesh, gt: Reference, cfg: EvalConfig = EvalCo
     return metrics_from_distances(*nearest_distances(pred_points, gt_points), cfg)
 
 
+def observed_part(gt: trimesh.Trimesh, hits: np.ndarray, radius: float = 0.5,
+                  samples: int = 2_000_000, seed: int = 0) -> np.ndarray:
+    """The ground truth the scans observed: points (M,3) sampled uniformly on ``gt`` (``samples``
+    of them) that lie within ``radius`` (m) of one of the scans' ``hits`` (N,3), world frame.
+
+    Roofs, the backs of buildings and the street beyond the sensor's reach hold no hit; a mesh
+    cannot be asked to recall them. The radius spans the gaps between a sweep's hits out at
+    30-40 m (the rings and columns of a 64-beam sensor are 0.2-0.6 m apart there).
+    """
+    points = sample_mesh(gt, samples, seed)
+    hits = np.asarray(hits, dtype=np.float64)
+    hits = hits[np.isfinite(hits).all(axis=1)]
+    if len(hits) == 0:
+        raise EvalInputError("no finite hit: the scans observed nothing")
+    d, _ = cKDTree(hits).query(points, distance_upper_bound=radius, workers=-1)
+    return points[np.isfinite(d)]
+
+
 # ---------------------------------------------------------------------------------------------
 # Smoothness
 

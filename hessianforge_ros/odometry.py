@@ -16,6 +16,7 @@ class Odometry:
         kiss.data.max_range = cfg.max_range
         kiss.data.min_range = cfg.min_range
         kiss.data.deskew = cfg.deskew
+        kiss.registration.max_num_threads = cfg.threads
         kiss.mapping.voxel_size = cfg.voxel_size if cfg.voxel_size > 0 else cfg.max_range / 100.0
         self.cfg = cfg
         self.icp = KissICP(kiss)

@@ -47,10 +47,72 @@ class Throttle:
 # ---------------------------------------------------------------------------------- front end
 
 
+class ScanSlots:
+    """A ring of shared-memory blocks that carry scans to the front-end process.
+
+    Pickled through the pipe, a 2.5 MB scan went out in 64 kB writes, and between two of them the
+    sending thread waited for the interpreter lock that training holds (up to the 5 ms switch
+    interval each): 100-200 ms a scan, a backlog at 10 Hz. A block is written with one copy and
+    only its name travels. Slot ``scan_id % count`` is written again only once ``count`` newer
+    scans were submitted, by when that scan is long read (the node holds fewer in flight).
+    """
+
+    def __init__(self, count: int):
+        self.count = count
+        self._blocks: list = [None] * count
+
+    def write(self, scan_id: int, points, times) -> tuple[str, int, bool]:
+        """Copy points (N,3) and times (N,) or None into a slot: (block name, N, has times)."""
+        from multiprocessing import shared_memory
+
+        import numpy as np
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        n = points.shape[0]
+        need = max(1, n * 16)  # x y z and a time, float32
+        k = scan_id % self.count
+        block = self._blocks[k]
+        if block is None or block.size < need:
+            if block is not None:
+                block.close()
+                block.unlink()
+            block = self._blocks[k] = shared_memory.SharedMemory(create=True, size=int(need * 1.5))
+        view = np.ndarray((n, 4), dtype=np.float32, buffer=block.buf)
+        view[:, :3] = points
+        if times is not None:
+            view[:, 3] = times
+        return block.name, n, times is not None
+
+    @staticmethod
+    def read(name: str, n: int, has_times: bool, cache: dict):
+        """(points (N,3), times (N,) or None), copied out of the block ``name`` (attachments are
+        kept in ``cache``)."""
+        from multiprocessing import shared_memory
+
+        import numpy as np
+        block = cache.get(name)
+        if block is None:
+            block = cache[name] = shared_memory.SharedMemory(name=name)
+        data = np.ndarray((n, 4), dtype=np.float32, buffer=block.buf).copy()
+        return data[:, :3], (data[:, 3].astype(np.float64) if has_times else None)
+
+    def close(self) -> None:
+        for block in self._blocks:
+            if block is not None:
+                block.close()
+                block.unlink()
+        self._blocks = [None] * self.count
+
+
+# Thread pools of the numerical libraries, one thread each in the front end: it has one core, and a
+# pool of two waited on its straggler while training held the other core (numpy's OpenBLAS in the
+# 3x3 transform of every scan). Set in the environment the process starts with, as the pools read
+# it when the libraries load.
+SINGLE_THREADED = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                          "NUMBA_NUM_THREADS")}
+
+
 def _serve(conn, settings: dict, use_odometry: bool) -> None:  # pragma: no cover (child process)
     """The front-end process: scans in, poses and updates out, in order; also state requests."""
-    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(name, "1")  # one core: the other one trains
     import numpy as np
     import torch
 
@@ -62,6 +124,8 @@ def _serve(conn, settings: dict, use_odometry: bool) -> None:  # pragma: no cove
     keep_freed_memory()
     front = FrontEnd(config_from_flat(settings), use_odometry)
     warm_up()
+    conn.send(("ready",))
+    attached: dict = {}
     while True:
         try:
             message = conn.recv()
@@ -72,7 +136,8 @@ def _serve(conn, settings: dict, use_odometry: bool) -> None:  # pragma: no cove
         kind = message[0]
         try:
             if kind == "scan":
-                _, scan_id, points, times, stamp, share = message
+                _, scan_id, block, n, has_times, stamp, share = message
+                points, times = ScanSlots.read(block, n, has_times, attached)
                 started = time.perf_counter()
                 pose_time, pose, world = front.register(points, times, stamp)
                 odometry_s = time.perf_counter() - started
@@ -119,28 +184,53 @@ class Failure:
 class FrontEndProcess:
     """A ``front_end.FrontEnd`` in a child process (spawned: no state of this one is inherited).
 
-    ``submit`` never blocks for long (the scan is written to a pipe); a reader thread turns what
-    comes back into ``PoseResult``, ``UpdateResult`` and ``Failure`` items on ``results``, in scan
-    order. ``state``, ``load_state`` and ``resume_at`` are answered after the scans submitted before
-    them. ``in_flight`` counts the scans submitted and not yet done (updated or failed).
+    ``submit`` never blocks: a sender thread writes the scan to the pipe (a write blocks while
+    the process is busy with the scan before: in the scan callback that held up the executor, and
+    the DDS reader's queue overflowed, 14 of 100 clouds lost at 10 Hz). A reader thread turns
+    what comes back into ``PoseResult``, ``UpdateResult`` and ``Failure`` items on ``results``, in
+    scan order. ``state``, ``load_state`` and ``resume_at`` are answered after the scans submitted
+    before them. ``in_flight`` counts the scans submitted and not yet done (updated or failed).
     """
 
     def __init__(self, cfg: MapperConfig, use_odometry: bool = True):
+        self._slots = ScanSlots(cfg.node.max_in_flight + 2)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._process = ctx.Process(target=_serve, args=(child, to_flat(cfg), use_odometry),
                                     name="front end", daemon=True)
-        self._process.start()
+        saved = {name: os.environ.get(name) for name in SINGLE_THREADED}
+        os.environ.update(SINGLE_THREADED)
+        try:
+            self._process.start()  # the child inherits this environment
+        finally:
+            for name, value in saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
         child.close()
         self.results: queue.Queue = queue.Queue()
         self._replies: queue.Queue = queue.Queue()
-        self._send_lock = threading.Lock()
+        self._outbox: queue.Queue = queue.Queue()
         self._count_lock = threading.Lock()
         self.in_flight = 0
         self._memory = 0
         self.alive = True
+        self.ready = threading.Event()  # set once the process has started and compiled its kernels
         self._reader = threading.Thread(target=self._read, name="front end reader", daemon=True)
         self._reader.start()
+        self._sender = threading.Thread(target=self._write, name="front end sender", daemon=True)
+        self._sender.start()
+
+    def _write(self) -> None:
+        while True:
+            message = self._outbox.get()
+            try:
+                self._conn.send(message)
+            except (OSError, ValueError):  # the process is gone: the reader reports it
+                return
+            if message is None:
+                return
 
     def _read(self) -> None:
         while True:
@@ -148,6 +238,7 @@ class FrontEndProcess:
                 message = self._conn.recv()
             except (EOFError, OSError):
                 self.alive = False
+                self.ready.set()  # nobody waits for a process that is gone
                 self._replies.put(RuntimeError("the front-end process ended"))
                 self.results.put(None)
                 return
@@ -163,6 +254,8 @@ class FrontEndProcess:
                 self.results.put(Failure(message[1], message[2]))
             elif kind == "reply":
                 self._replies.put(message[1])
+            elif kind == "ready":
+                self.ready.set()
 
     def _done(self) -> None:
         with self._count_lock:
@@ -171,15 +264,14 @@ class FrontEndProcess:
     def _send(self, message) -> None:
         if not self.alive:
             raise RuntimeError("the front-end process is not running")
-        with self._send_lock:
-            self._conn.send(message)
+        self._outbox.put(message)
 
     def submit(self, scan_id: int, points, times, stamp: float, share: float = 1.0) -> None:
         """Queue a scan (points (N,3) sensor frame, per-point times (N,) or None, stamp s)."""
         with self._count_lock:
             self.in_flight += 1
         try:
-            self._send(("scan", scan_id, points, times, stamp, share))
+            self._send(("scan", scan_id, *self._slots.write(scan_id, points, times), stamp, share))
         except Exception:
             self._done()
             raise
@@ -210,15 +302,14 @@ class FrontEndProcess:
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop the process (it finishes the scan at hand); killed after ``timeout`` s."""
-        try:
-            self._send(None)
-        except Exception:
-            pass
+        if self.alive:
+            self._outbox.put(None)
         self._process.join(timeout)
         if self._process.is_alive():
             self._process.kill()
             self._process.join(1.0)
         self.alive = False
+        self._slots.close()
 
 
 class Pacer:
@@ -264,6 +355,19 @@ class Pacer:
 # ---------------------------------------------------------------------------------- training
 
 
+TRAINING_NICENESS = 10  # the training thread yields the CPU to the front end, DDS and services
+
+
+def _yield_to_others() -> None:
+    """Lower the calling thread's scheduling priority (Linux: per thread), so that training takes
+    the CPU that the front end, DDS and the node's callbacks leave: measured with a replayed bag
+    at 10 Hz on 2 cores, the front end otherwise lost half its core and a backlog of scans grew."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), TRAINING_NICENESS)
+    except (AttributeError, OSError):  # not Linux, or not permitted: train at the same priority
+        pass
+
+
 class TrainingWorker(threading.Thread):
     """Optimiser steps on the replay buffer: continuously while scans come in, and after they stop
     until the node has run ``steps_per_scan`` steps for every scan ingested (the offline
@@ -286,6 +390,7 @@ class TrainingWorker(threading.Thread):
         self._wake.set()
 
     def run(self) -> None:
+        _yield_to_others()
         while not self._halt.is_set():
             if self._budget <= 0:
                 self._wake.wait(0.5)

@@ -109,6 +109,7 @@ def test_front_end_process_poses_and_prepares_scans_in_order_and_survives_a_bad_
     scans = [scenes.scan(o, noise=0.01, rng=rng, max_range=12.0)[0] - o for o in origins]
     front = FrontEndProcess(cfg)
     try:
+        assert front.ready.wait(120.0) and front.alive
         front.submit(0, scans[0].astype(np.float32), None, 0.0)
         front.submit(1, np.full((10, 3), np.nan, np.float32), None, 0.1)  # nothing usable
         front.submit(2, scans[1].astype(np.float32), None, 0.2, share=0.5)

@@ -63,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
+    # hand the interpreter lock over every millisecond (default 5): the scan callback, the results
+    # thread and the services wait less for the training thread between two of its operations
+    sys.setswitchinterval(0.001)
     import rclpy
     import rclpy.logging
     import torch  # noqa: F401  (loaded before any ROS thread runs)
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:
             logger.error(f"bad setting: {exc}")
             return 2
-        except ValueError as exc:  # unreadable node.map_file
+        except (ValueError, RuntimeError) as exc:  # unreadable node.map_file, no front end
             logger.error(str(exc))
             return 1
         executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
