@@ -1,17 +1,20 @@
-"""Throughput of the mapper node's pipeline, without ROS: odometry, training and meshing per scan.
+"""Where the node's time goes, stage by stage, without ROS transport: one 124k-point scan's way into
+the map, one training step's parts, and meshing, marker conversion and publishing.
 
-    python bench/bench_node.py [--out DIR] [--scans N] [--params FILE] [--seed S]
+    python bench/bench_node.py [--out DIR] [--scans N] [--params FILE] [--seed S] [--steps K]
 
-Simulates a 64-beam x 2048-column LiDAR (about 120k points a scan, motion-distorted, with
-per-point times) driving down an object-rich street at 8 m/s, 10 Hz, and feeds the scans to a
-``Mapper`` with the default settings (or those of a ROS params file) the way the node does:
-``register`` (KISS-ICP, deskewing) then ``integrate`` (``trainer.steps_per_scan`` steps).
+Simulates a 64-beam x 2048-column LiDAR (about 124k points a scan, motion-distorted, with per-point
+times) driving down an object-rich street at 8 m/s, 10 Hz, and takes the scans the way the node
+does, each stage timed: decoding the PointCloud2 (``msg_adapters.point_cloud2.read_cloud``), the
+front end (odometry; the scan's valid hits; leaves and seen-free marks; normals; samples) and writing
+the update into the map (allocation, seen-free marks, support counts, replay insert). After every
+scan it runs ``--steps`` training steps with the step profiled part by part (batch draw, octree
+query, feature gather, decoder and Eikonal gradient, BCE and Eikonal losses, Hessian term, backward,
+clipping and optimisers). Then one local re-mesh, its conversion to RViz markers and a publication
+of them. Settings: the node's CPU profile (``node.profile: cpu``) unless ``--params``.
 
-Reports the odometry time per scan, the training steps per second, the scans fully processed per
-second (register + integrate, one after the other, as the node does when it drops no scan), the
-odometry drift against the simulated poses (from the second scan to the last), and the cost of
-one local re-mesh and of its conversion to RViz markers (the node's mesh timer). Prints a table
-and writes DIR/node.json (atomically).
+Each stage runs on one core here, one after the other; in the node the front end has a core of its
+own and training the other. Prints a table and writes DIR/node.json (atomically).
 """
 from __future__ import annotations
 
@@ -29,13 +32,18 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from hessianforge_ros import atomic  # noqa: E402
-from hessianforge_ros.config import ConfigError, MapperConfig, load_config, to_flat  # noqa: E402
+from hessianforge_ros.config import (PROFILES, ConfigError, MapperConfig, config_from_flat,  # noqa: E402
+                                     load_config, to_flat)
 from hessianforge_ros.datasets.lidar import LidarConfig, scan  # noqa: E402
 from hessianforge_ros.datasets.scene import StreetConfig, make_street  # noqa: E402
+from hessianforge_ros.front_end import FrontEnd  # noqa: E402
 from hessianforge_ros.mapper import Mapper  # noqa: E402
+from hessianforge_ros.runtime import keep_freed_memory  # noqa: E402
 from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
 
 TRAJECTORY = Trajectory()  # the sensor path, from rest (the simulated sweeps and the drift's truth)
+FRONT_STAGES = ("decode", "odometry", "select", "leaves", "normals", "samples")
+APPLY_STAGES = ("allocation", "seen_marks", "support", "replay_insert")
 
 
 def simulate(count: int, seed: int):
@@ -61,30 +69,52 @@ def simulate(count: int, seed: int):
     return sweeps, lidar.rate
 
 
-def run(cfg: MapperConfig, sweeps, rate: float) -> tuple[list[dict], dict]:
-    """Feed the sweeps through a Mapper; per-scan rows and a summary."""
-    mapper = Mapper(cfg)
-    rows = []
-    for k, (points, times, _) in enumerate(sweeps):
-        steps_before = mapper.trainer.stats.steps
+def decoder():
+    """``(xyz, times) -> (xyz, times)`` through a PointCloud2 message, or None without ROS."""
+    try:
+        from msg_adapters.point_cloud2 import read_cloud, to_point_cloud2
+    except ImportError:
+        return None
+
+    def through(points, times, stamp):
+        msg = to_point_cloud2(points, stamp, "lidar", times=times)
         started = time.perf_counter()
-        pose, world = mapper.register(points, times, k / rate)
-        registered = time.perf_counter()
-        mapper.integrate(world, pose[:3, 3])
-        done = time.perf_counter()
-        rows.append({"scan": k, "points": int(len(points)), "odometry_ms": 1e3 * (registered - started),
-                     "integrate_s": done - registered,
-                     "steps": mapper.trainer.stats.steps - steps_before,
-                     "total_s": done - started})
-        print(f"{k:>4} {len(points):>8} {rows[-1]['odometry_ms']:>12.1f} "
-              f"{rows[-1]['integrate_s']:>12.2f} {rows[-1]['steps']:>6} "
-              f"{rows[-1]['total_s']:>9.2f}", flush=True)
+        cloud = read_cloud(msg)
+        return cloud.xyz, cloud.times, time.perf_counter() - started
+    return through
+
+
+def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict], dict]:
+    front = FrontEnd(cfg)
+    mapper = Mapper(cfg, use_odometry=False, front=front)
+    decode = decoder()
+    rows, step_profiles = [], []
+    for k, (points, times, _) in enumerate(sweeps):
+        row = {"scan": k, "points": int(len(points))}
+        if decode is not None:
+            points, times, row["decode"] = decode(points, times, k / rate)
+        started = time.perf_counter()
+        pose_time, pose, world = front.register(points, times, k / rate)
+        row["odometry"] = time.perf_counter() - started
+        mapper.record_pose(pose_time, pose)
+        update = front.prepare(world, pose[:3, 3])
+        mapper.apply(update)
+        row.update({key: update.seconds[key] for key in ("select", "leaves", "normals", "samples", *APPLY_STAGES)})
+        row["rays"] = update.rays
+        for _ in range(steps):
+            mapper.trainer.profile = {}
+            t = time.perf_counter()
+            mapper.step()
+            mapper.trainer.profile["total"] = time.perf_counter() - t
+            step_profiles.append(mapper.trainer.profile)
+        mapper.trainer.profile = None
+        rows.append(row)
+        print(f"{k:>4} {len(points):>8} " + " ".join(f"{1e3 * row.get(s, float('nan')):>9.1f}"
+                                                     for s in (*FRONT_STAGES, *APPLY_STAGES)), flush=True)
 
     # Drift from the second scan on: the first has no motion estimate to deskew with, so its
-    # frame (the map frame) is the distorted sweep itself. Each estimate is compared with the
-    # true pose at the time it refers to (KISS-ICP deskews to the end of the sweep): against the
-    # sweep-start poses, the 20-scan run from rest read 0.76 m of "drift" that was the extra
-    # distance covered while accelerating (one sweep later at both ends).
+    # frame (the map frame) is the distorted sweep itself. Each estimate is compared with the true
+    # pose at the time it refers to (KISS-ICP deskews to the end of the sweep).
     reference = min(1, len(sweeps) - 1)
     (t_ref, pose_ref), (t_last, pose_last) = mapper.poses[reference], mapper.poses[-1]
     truth = np.linalg.inv(TRAJECTORY.pose(t_ref)) @ TRAJECTORY.pose(t_last)
@@ -92,78 +122,105 @@ def run(cfg: MapperConfig, sweeps, rate: float) -> tuple[list[dict], dict]:
     started = time.perf_counter()
     mesh = mapper.local_mesh()
     mesh_s = time.perf_counter() - started
-    markers_s = None
+    markers_s = publish_s = None
     try:
         from msg_adapters.mesh_markers import mesh_to_markers
         started = time.perf_counter()
-        mesh_to_markers(mesh.vertices, mesh.faces, cfg.node.map_frame, 0.0,
-                        cfg.node.marker_max_triangles)
+        markers, _ = mesh_to_markers(mesh.vertices, mesh.faces, cfg.node.map_frame, 0.0,
+                                     cfg.node.marker_max_triangles)
         markers_s = time.perf_counter() - started
+        publish_s = publish_once(markers)
     except ImportError:  # no ROS message packages here
         pass
 
-    odometry = [r["odometry_ms"] for r in rows[1:]] or [rows[0]["odometry_ms"]]
+    later = rows[1:] or rows  # the first scan has no map to match yet
+    stage_ms = {s: 1e3 * float(np.median([r[s] for r in later])) for s in (*FRONT_STAGES, *APPLY_STAGES)
+                if s in later[0]}
+    steady = step_profiles[len(step_profiles) // 5:] or step_profiles
+    step_ms = {part: 1e3 * float(np.median([p.get(part, 0.0) for p in steady])) for part in steady[0]}
     summary = {
         "scans": len(rows),
         "points_per_scan": float(np.mean([r["points"] for r in rows])),
-        "odometry_ms_mean": float(np.mean(odometry)),
-        "odometry_ms_max": float(np.max(odometry)),
-        "training_steps_per_second": mapper.trainer.stats.steps_per_second(),
-        "integrate_s_mean": float(np.mean([r["integrate_s"] for r in rows])),
-        "scans_per_second": len(rows) / sum(r["total_s"] for r in rows),
+        "rays_per_scan": float(np.mean([r["rays"] for r in rows])),
+        "stage_ms": stage_ms,
+        "front_end_ms": sum(stage_ms.get(s, 0.0) for s in FRONT_STAGES),
+        "apply_ms": sum(stage_ms[s] for s in APPLY_STAGES),
+        "step_ms": step_ms,
+        "training_steps_per_second": 1e3 / step_ms["total"] if step_ms else 0.0,
         "odometry_drift_m": float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3])),
         "distance_travelled_m": float(np.linalg.norm(truth[:3, 3])),
-        "local_mesh_s": mesh_s,
-        "markers_s": markers_s,
-        "mesh_vertices": int(len(mesh.vertices)),
-        "mesh_faces": int(len(mesh.faces)),
-        "memory_mb": mapper.trainer.memory_bytes() / 2**20,
-        "device": str(mapper.trainer.device),
+        "local_mesh_s": mesh_s, "markers_s": markers_s, "publish_s": publish_s,
+        "mesh_vertices": int(len(mesh.vertices)), "mesh_faces": int(len(mesh.faces)),
+        "memory_mb": {part: size / 2**20 for part, size in mapper.memory().items()},
+        "device": str(mapper.device),
     }
     return rows, summary
+
+
+def publish_once(markers) -> float | None:
+    """Seconds to publish ``markers`` once on a fresh rclpy publisher (serialisation included)."""
+    try:
+        import rclpy
+        from visualization_msgs.msg import MarkerArray
+    except ImportError:
+        return None
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node("bench_node_publisher", context=context)
+        publisher = node.create_publisher(MarkerArray, "bench_node/mesh", 1)
+        started = time.perf_counter()
+        publisher.publish(markers)
+        return time.perf_counter() - started
+    finally:
+        rclpy.try_shutdown(context=context)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder")
-    parser.add_argument("--scans", type=int, default=5,
-                        help="simulated scans (each costs trainer.steps_per_scan steps)")
+    parser.add_argument("--scans", type=int, default=20, help="simulated scans")
     parser.add_argument("--params", type=Path, default=None,
-                        help="ROS params YAML with the settings (default: the built-in defaults)")
+                        help="ROS params YAML with the settings (default: the node's CPU profile)")
+    parser.add_argument("--steps", type=int, default=3, help="training steps profiled after each scan")
     parser.add_argument("--seed", type=int, default=0, help="street layout and sensor noise seed")
     args = parser.parse_args(argv)
     if args.scans < 1:
         parser.error(f"--scans must be >= 1, got {args.scans}")
     try:
-        cfg = load_config(args.params) if args.params else MapperConfig()
+        cfg = (load_config(args.params) if args.params else
+               config_from_flat({**to_flat(MapperConfig()), **PROFILES["cpu"]}))
     except ConfigError as exc:
         print(f"bench_node: {exc}", file=sys.stderr)
         return 2
-
+    keep_freed_memory()
     started = time.perf_counter()
     sweeps, rate = simulate(args.scans, args.seed)
     print(f"simulated {args.scans} scans in {time.perf_counter() - started:.1f} s; settings: "
-          f"{args.params or 'defaults'}, {cfg.trainer.steps_per_scan} steps per scan, "
-          f"batch {cfg.trainer.batch_size}, torch threads {cfg.trainer.torch_threads or 'default'}")
-    print(f"{'scan':>4} {'points':>8} {'odometry ms':>12} {'integrate s':>12} {'steps':>6} "
-          f"{'total s':>9}")
-    rows, summary = run(cfg, sweeps, rate)
+          f"{args.params or 'the CPU profile'}, {cfg.sampling.rays_per_scan} rays a scan, batch "
+          f"{cfg.trainer.batch_size}, torch threads {cfg.trainer.torch_threads or 'default'}")
+    print(f"{'scan':>4} {'points':>8} " + " ".join(f"{s[:9]:>9}" for s in (*FRONT_STAGES, *APPLY_STAGES))
+          + "   (ms)")
+    rows, summary = run(cfg, sweeps, rate, args.steps)
 
-    print()
-    print(f"odometry            {summary['odometry_ms_mean']:8.1f} ms/scan (max "
-          f"{summary['odometry_ms_max']:.1f}; the first scan, with no map yet, left out)")
-    print(f"training            {summary['training_steps_per_second']:8.2f} steps/s")
-    print(f"fully processed     {summary['scans_per_second']:8.3f} scans/s "
-          f"(register + {cfg.trainer.steps_per_scan} steps)")
-    print(f"odometry drift      {summary['odometry_drift_m']:8.2f} m over "
+    print("\none scan (median over scans 2..N, ms):")
+    for stage, ms in summary["stage_ms"].items():
+        print(f"  {stage:<28} {ms:8.1f}")
+    print(f"  {'front end (decode..samples)':<28} {summary['front_end_ms']:8.1f}   target: under 100 ms")
+    print(f"  {'into the map (under the lock)':<28} {summary['apply_ms']:8.1f}")
+    print("\none training step (median, ms):")
+    for part, ms in summary["step_ms"].items():
+        print(f"  {part:<28} {ms:8.1f}")
+    print(f"  = {summary['training_steps_per_second']:.1f} steps/s on one core")
+    print(f"\nodometry drift      {summary['odometry_drift_m']:8.2f} m over "
           f"{summary['distance_travelled_m']:.1f} m (scan 1 to the last)")
-    markers = (f", markers {summary['markers_s']:.2f} s" if summary["markers_s"] is not None
-               else "")
+    extra = "".join(f", {name} {summary[key] * 1e3:.0f} ms" for name, key in
+                    (("markers", "markers_s"), ("publish", "publish_s")) if summary[key] is not None)
     print(f"local mesh          {summary['local_mesh_s']:8.2f} s ({summary['mesh_vertices']} "
-          f"vertices, {summary['mesh_faces']} faces){markers}")
+          f"vertices, {summary['mesh_faces']} faces){extra}")
 
     payload = {"torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-               "params": str(args.params) if args.params else None, "seed": args.seed,
+               "params": str(args.params) if args.params else "profile:cpu", "seed": args.seed,
                "settings": to_flat(cfg), "summary": summary, "scans": rows}
     path = args.out / "node.json"
     atomic.write_text(path, json.dumps(payload, indent=2) + "\n")

@@ -79,17 +79,23 @@ class Mapper:
         """The second half of ``ingest``: allocate the update's leaves, mark those seen free, count
         the surface samples in their leaves and queue the samples inside the map for training
         (under the lock). Returns the samples that joined the replay buffer."""
-        started = time.perf_counter()
         octree = self.trainer.field.octree
         device = octree.device_
-        samples = update.samples.to(device)
+        seconds = update.seconds
         with self.lock:
+            t0 = time.perf_counter()
             octree.allocate_leaves(torch.from_numpy(update.leaves).to(device), unique=True)
+            t1 = time.perf_counter()
             octree.add_seen_leaves(torch.from_numpy(update.seen).to(device), unique=True)
+            t2 = time.perf_counter()
+            samples = update.samples.to(device)
             samples = samples.select(octree.add_support(samples.points, samples.kind == SURFACE))
+            t3 = time.perf_counter()
             self.trainer.replay.add(samples)
             self.trainer.scan_added(len(samples))
-        update.seconds["apply"] = time.perf_counter() - started
+            t4 = time.perf_counter()
+        seconds.update(allocation=t1 - t0, seen_marks=t2 - t1, support=t3 - t2, replay_insert=t4 - t3)
+        seconds["apply"] = t4 - t0
         return len(samples)
 
     def ingest(self, world_points: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:

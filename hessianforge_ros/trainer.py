@@ -99,6 +99,7 @@ class Trainer:
         self.recent: collections.deque[int] = collections.deque(maxlen=cfg.trainer.recent_scans)
         self.stats = TrainStats()
         self.lock = threading.RLock()
+        self.profile: dict[str, float] | None = None  # when a dict: seconds per part of each step
 
     # ------------------------------------------------------------------ data
     def scan_added(self, samples: int) -> None:
@@ -161,10 +162,18 @@ class Trainer:
         return Samples.cat([self.replay.draw(b - n_replay, self.generator, recent=window),
                             self.replay.draw(n_replay, self.generator)])
 
+    def _tick(self, part: str, since: float) -> float:
+        """Add the time since ``since`` to ``profile[part]`` (when profiling); returns now."""
+        now = time.perf_counter()
+        if self.profile is not None:
+            self.profile[part] = self.profile.get(part, 0.0) + now - since
+        return now
+
     def forward(self, batch: Samples) -> StepGraph:
         """The weighted loss terms of one batch, on gathered copies of the feature rows it uses."""
         lc = self.cfg.loss
         octree = self.field.octree
+        t = time.perf_counter()
         lookup = octree.locate(batch.points)
         near = lookup.inside & (batch.labels.abs() < lc.eikonal_band)
         eikonal = lc.eikonal_weight > 0
@@ -190,6 +199,7 @@ class Trainer:
         hessian = hessian and xs.shape[0] > 0
         xh = stencil_points(xs, lc.fd_step) if lc.hessian_mode == "hybrid" else xs
         lookup_h = octree.locate(xh)
+        t = self._tick("octree query", t)
 
         n, nh = order.numel(), xh.shape[0]
         gathered, feats, feats_h = [], [], []
@@ -201,12 +211,15 @@ class Trainer:
             feats.append(g.values[g.inverse[: n * 8]].view(n, 8, octree.dim))
             feats_h.append(g.values[g.inverse[n * 8:]].view(nh, 8, octree.dim))
             gathered.append(g)
+        t = self._tick("feature gather", t)
 
         sdf, grad, _ = self.field.derivatives(lookup, feats, order=1 if eikonal else 0, rows=m)
+        t = self._tick("decoder and Eikonal gradient", t)
         inside = lookup.inside
         terms = {"bce": lc.bce_weight * bce_loss(sdf[inside], labels[inside], lc.sigmoid_scale)}
         if eikonal and m:
             terms["eikonal"] = lc.eikonal_weight * eikonal_loss(grad)
+        t = self._tick("BCE and Eikonal losses", t)
         if hessian:
             if lc.hessian_mode == "hybrid":
                 _, _, lap = self.field.derivatives(lookup_h, feats_h, order=2)
@@ -215,6 +228,7 @@ class Trainer:
                 energy = hessian_energy(lambda x: self.field.evaluate(x, lookup_h, feats_h), xs,
                                         "autograd", lc.fd_step)
             terms["hessian"] = lc.hessian_weight * energy
+            self._tick("Hessian term", t)
         terms["total"] = sum(terms.values())
         return StepGraph(terms, gathered, list(self.field.decoder.parameters()))
 
@@ -226,13 +240,19 @@ class Trainer:
             if len(self.replay) == 0:
                 return {}
             t0 = time.perf_counter()
-            graph = self.forward(self._batch(replay_only))
-            grads = self._clipped(self._gradients(graph))
+            batch = self._batch(replay_only)
+            self._tick("batch draw", t0)
+            graph = self.forward(batch)
+            t = time.perf_counter()
+            grads = self._gradients(graph)
+            t = self._tick("backward", t)
+            grads = self._clipped(grads)
             k = len(graph.decoder_params)
             for p, g in zip(graph.decoder_params, grads[:k]):
                 p.grad = g
             self.optimizer.step()
             self.feature_optimizer.step(list(self.field.octree.features), graph.gathered, grads[k:])
+            self._tick("clipping and optimisers", t)
             self.stats.steps += 1
             self.stats.train_seconds += time.perf_counter() - t0
             self.stats.last_losses = {k: float(v.detach()) for k, v in graph.terms.items()}
