@@ -136,10 +136,10 @@ def _serve(conn, settings: dict, use_odometry: bool) -> None:  # pragma: no cove
         kind = message[0]
         try:
             if kind == "scan":
-                _, scan_id, block, n, has_times, stamp, share = message
+                _, scan_id, block, n, has_times, stamp, share, given = message
                 points, times = ScanSlots.read(block, n, has_times, attached)
                 started = time.perf_counter()
-                pose_time, pose, world = front.register(points, times, stamp)
+                pose_time, pose, world = front.register(points, times, stamp, given)
                 odometry_s = time.perf_counter() - started
                 if not np.isfinite(pose).all():
                     raise ValueError("the estimated pose is not finite")
@@ -266,12 +266,13 @@ class FrontEndProcess:
             raise RuntimeError("the front-end process is not running")
         self._outbox.put(message)
 
-    def submit(self, scan_id: int, points, times, stamp: float, share: float = 1.0) -> None:
-        """Queue a scan (points (N,3) sensor frame, per-point times (N,) or None, stamp s)."""
+    def submit(self, scan_id: int, points, times, stamp: float, share: float = 1.0, pose=None) -> None:
+        """Queue a scan (points (N,3) sensor frame, per-point times (N,) or None, stamp s; a known
+        pose (4,4) instead of odometry)."""
         with self._count_lock:
             self.in_flight += 1
         try:
-            self._send(("scan", scan_id, *self._slots.write(scan_id, points, times), stamp, share))
+            self._send(("scan", scan_id, *self._slots.write(scan_id, points, times), stamp, share, pose))
         except Exception:
             self._done()
             raise

@@ -14,7 +14,10 @@ interpolated at that pose's time, so mesh and poses land in the dataset's world 
 from __future__ import annotations
 
 import argparse
+import collections
+import itertools
 import json
+import os
 import resource
 import sys
 import time
@@ -72,6 +75,44 @@ def bag_scans(path: Path, topic: str | None, gt_topic: str, start: int, count: i
     return total, gen()
 
 
+AHEAD = 2  # scans the front-end process prepares ahead of training
+
+
+def _in_process(front, scans, given_pose):
+    """(scan, pose time, pose, update, front-end seconds) of each scan, one after the other."""
+    for scan in scans:
+        started = time.perf_counter()
+        pose_time, pose, update = front.process(scan.points, scan.times, scan.stamp, given_pose(scan))
+        yield scan, pose_time, pose, update, time.perf_counter() - started
+
+
+def _pipelined(front, scans, given_pose, source):
+    """The same from a ``FrontEndProcess``: scan k+1 is prepared while scan k trains."""
+    from ..workers import Failure, PoseResult, UpdateResult
+    waiting, poses, ids = collections.deque(), {}, itertools.count()
+    scans = iter(scans)
+
+    def feed():
+        scan = next(scans, None)
+        if scan is not None:
+            front.submit(next(ids), scan.points, scan.times, scan.stamp, 1.0, given_pose(scan))
+            waiting.append(scan)
+    for _ in range(AHEAD):
+        feed()
+    while waiting:
+        item = front.results.get()
+        if item is None:
+            raise RuntimeError("the front-end process ended")
+        if isinstance(item, PoseResult):
+            poses[item.scan_id] = item
+        elif isinstance(item, Failure):
+            raise ValueError(f"{source}: scan {item.scan_id}: {item.reason}")
+        elif isinstance(item, UpdateResult):
+            scan, pose = waiting.popleft(), poses.pop(item.scan_id)
+            feed()
+            yield scan, pose.pose_time, pose.pose, item.update, sum(item.update.seconds.values())
+
+
 def parse_args(argv):
     p = argparse.ArgumentParser(
         prog="map", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -96,6 +137,10 @@ def parse_args(argv):
     p.add_argument("--topic", default=None, help="bag PointCloud2 topic (default: the only one)")
     p.add_argument("--gt-topic", default="/ground_truth", help="bag ground-truth Odometry topic")
     p.add_argument("--no-refine", action="store_true", help="skip the test-time mesh refinement")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads for training (default: every core)")
+    p.add_argument("--one-process", action="store_true",
+                   help="prepare each scan in this process, between training (default with one core)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a parameter, e.g. --set trainer.steps_per_scan=10 (YAML value syntax)")
     return p.parse_args(argv)
@@ -120,31 +165,51 @@ def main(argv=None) -> int:
         print(f"map: {args.sequence}: no such file or folder", file=sys.stderr)
         return 2
     from ..mapper import Mapper  # heavy imports (torch) after argument checks
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    pipelined = cores > 1 and not args.one_process
+    # a batch run takes the machine (the params' trainer.torch_threads suit the node, beside
+    # odometry and DDS): training every core, the front end, in a process of its own, preparing the
+    # next scans meanwhile. It needs a tenth of a core here, so training does not leave it one:
+    # 50 scans of the demo street, CPU profile, 2 cores: 87 s with one thread and one process,
+    # 84 s pipelined with one thread, 70 s pipelined with two (the same mesh each time)
+    cfg.trainer.torch_threads = args.threads or cores
     is_kitti = scan_folder(args.sequence) is not None
+    front = None
     try:
         total, scans = (kitti_scans(args.sequence, args.start, args.frames) if is_kitti else
                         bag_scans(args.sequence, args.topic, args.gt_topic, args.start, args.frames))
-        mapper = Mapper(cfg, use_odometry=args.poses == "odometry")
+        use_odometry = args.poses == "odometry"
+        if pipelined:
+            from ..workers import FrontEndProcess
+            front = FrontEndProcess(cfg, use_odometry)
+            if not front.ready.wait(120.0) or not front.alive:
+                raise RuntimeError("the front-end process did not start")
+        mapper = Mapper(cfg, use_odometry=use_odometry, front=front)
         t0 = time.perf_counter()
         gt_track, n = [], 0
         scan_max: dict[str, list] = {}  # per loss term: its maximum over each scan's steps
-        timing = {"odometry_s": 0.0, "training_s": 0.0}
-        for scan in tqdm(scans, total=total, desc="map", unit="scan"):
-            pose = None
-            if args.poses == "gt":
-                if scan.gt_pose is None:
-                    raise ValueError(f"{args.sequence}: --poses gt but scan at {scan.stamp:.3f} s has no pose")
-                pose = scan.gt_pose
-            t1 = time.perf_counter()
-            pose, world = mapper.register(scan.points, scan.times, scan.stamp, pose)
+        timing = {"front_end_s": 0.0, "training_s": 0.0}
+
+        def given_pose(scan):
+            if args.poses != "gt":
+                return None
+            if scan.gt_pose is None:
+                raise ValueError(f"{args.sequence}: --poses gt but scan at {scan.stamp:.3f} s has no pose")
+            return scan.gt_pose
+
+        updates = (_pipelined(front, scans, given_pose, args.sequence) if pipelined
+                   else _in_process(mapper.front, scans, given_pose))
+        for scan, pose_time, pose, update, front_s in tqdm(updates, total=total, desc="map", unit="scan"):
             if scan.gt_pose is not None:
                 gt_track.append((scan.stamp, scan.gt_pose))
             t2 = time.perf_counter()
-            mapper.integrate(world, pose[:3, 3], args.steps)
+            mapper.record_pose(pose_time, pose)
+            mapper.apply(update)
+            mapper.train(cfg.trainer.steps_per_scan if args.steps is None else args.steps)
             maxima = mapper.stats.scan_max
             for key in sorted(set(scan_max) | set(maxima)):
                 scan_max.setdefault(key, [None] * n).append(maxima.get(key))
-            timing["odometry_s"] += t2 - t1
+            timing["front_end_s"] += front_s
             timing["training_s"] += time.perf_counter() - t2
             n += 1
         if n == 0:
@@ -165,9 +230,12 @@ def main(argv=None) -> int:
         mesh = mapper.refine(mesh)
         timing["refine_s"] = time.perf_counter() - t4
         timing["total_s"] = time.perf_counter() - t0
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:
         print(f"map: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if front is not None:
+            front.close()
     args.out.mkdir(parents=True, exist_ok=True)
     atomic.export_mesh(mesh, args.out / "mesh.ply")
     mapper.save_poses(args.out / "poses.txt")
