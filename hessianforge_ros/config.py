@@ -208,6 +208,8 @@ class NodeConfig:
     shutdown_timeout: float = _f(15.0, "seconds a stop signal leaves for the scans in flight and the "
                                  "final steps; the save follows", min=0.0)
     mesh_period: float = _f(2.0, "seconds between mesh publications", min=0.0, min_exclusive=True)
+    mesh_resolution: float = _f(0.0, "grid step (m) of the published mesh; 0: mesher.resolution (the "
+                                "saved mesh always has that)", min=0.0)
     status_period: float = _f(5.0, "seconds between status log lines", min=0.0, min_exclusive=True)
     marker_max_triangles: int = _f(65536, "triangles per mesh marker chunk", min=1)
     output_dir: str = _f("out", "where save_mesh / save_map / shutdown write files")
@@ -245,8 +247,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     # 64.0 %, recall 33.9 -> 49.1 %), 4000 of them (F 72.7 %; far more samples than training
     # consumes at 10 Hz, 24k a scan against ~2.5k a step, which is what coverage needs); normals
     # cached per leaf-sized voxel, which those rays revisit scan after scan
-    # (normals 50 -> 30 ms a scan, F 72.4 %); a smaller box re-meshed, less often (a local mesh of
-    # the default 25 m box took 8.8 s)
+    # (normals 50 -> 30 ms a scan, F 72.4 %); a smaller box re-meshed, less often (a local mesh
+    # of the default 25 m box took 8.8 s; beside training and ingestion, meshing slows both)
     "cpu": {"decoder.hidden_dim": 64, "decoder.latent_dim": 16, "trainer.batch_size": 2048,
             "loss.hessian_samples": 64, "sampling.rays_per_scan": 4000, "sampling.ray_stratum": 0.2,
             "sampling.normal_map_voxel": 0.2, "mesher.local_radius": 15.0,

@@ -16,6 +16,7 @@ node ingests every scan as it comes and trains continuously on a time budget.
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from pathlib import Path
@@ -46,6 +47,7 @@ class Mapper:
         self.trainer = Trainer(cfg, field)
         self.front = front if front is not None else FrontEnd(cfg, use_odometry)
         self.mesher = Mesher(cfg.mesher)
+        self._display: Mesher | None = None  # a coarser mesher for the node's live mesh
         self.poses: list[tuple[float, np.ndarray]] = []  # (stamp s, T_world_lidar)
         self._mesh_lock = threading.Lock()
 
@@ -160,12 +162,19 @@ class Mapper:
         verts, _ = refine_mesh(mesh.vertices, mesh.faces, self.cfg.refine)
         return trimesh.Trimesh(verts, mesh.faces, process=False)
 
-    def local_mesh(self, refine: bool = True) -> trimesh.Trimesh:
-        """Re-mesh around the latest sensor position, merged with the cached rest of the map."""
+    def local_mesh(self, refine: bool = True, resolution: float = 0.0) -> trimesh.Trimesh:
+        """Re-mesh around the latest sensor position, merged with the cached rest of the map;
+        ``resolution`` (m), when set, is that of a separate display mesh (a grid twice as coarse
+        costs an eighth of the field queries), not of the saved one."""
         center = self.poses[-1][1][:3, 3] if self.poses else np.zeros(3)
         snapshot = self.trainer.snapshot()
         with self._mesh_lock:
-            mesh = self.mesher.update(snapshot, center)
+            mesher = self.mesher
+            if resolution > 0 and resolution != self.cfg.mesher.resolution:
+                if self._display is None or self._display.res != resolution:
+                    self._display = Mesher(dataclasses.replace(self.cfg.mesher, resolution=resolution))
+                mesher = self._display
+            mesh = mesher.update(snapshot, center)
         return self.refine(mesh) if refine else mesh
 
     def full_mesh(self, refine: bool = True) -> trimesh.Trimesh:

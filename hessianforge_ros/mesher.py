@@ -22,6 +22,8 @@ from skimage.measure import marching_cubes
 
 from .config import MesherConfig
 from .field import NeuralSDF
+from .morton import sorted_unique
+from .raycast import CellKeys
 
 OUTSIDE_VALUE = 1.0  # SDF stand-in (m) at unobserved grid points; their cells are dropped anyway
 
@@ -46,16 +48,23 @@ class Mesher:
     def blocks(self, field: NeuralSDF, lo=None, hi=None) -> np.ndarray:
         """(K,3) int block coordinates overlapping allocated leaves, optionally inside the box [lo, hi] (m)."""
         leaves = field.octree.leaf_coords().cpu().numpy()
+        w = field.octree.leaf_size
+        if lo is not None and leaves.shape[0]:  # only the leaves of blocks that can touch the box
+            reach = self.block_size
+            near = np.all(((leaves + 1) * w >= np.asarray(lo) - reach) & (leaves * w <= np.asarray(hi) + reach),
+                          axis=1)
+            leaves = leaves[near]
         if leaves.shape[0] == 0:
             return np.zeros((0, 3), dtype=np.int64)
-        w = field.octree.leaf_size
         first = np.floor(leaves * w / self.block_size).astype(np.int64)
         last = np.floor(((leaves + 1) * w - 1e-9) / self.block_size).astype(np.int64)
         spans = [first]
         for axis_mask in range(1, 8):  # a leaf may straddle block borders on each axis
             pick = np.array([(axis_mask >> a) & 1 for a in range(3)], dtype=bool)
             spans.append(np.where(pick, last, first))
-        blocks = np.unique(np.concatenate(spans), axis=0)
+        spans = np.concatenate(spans)
+        layout = CellKeys.around(spans)  # distinct blocks by sorting packed keys: np.unique(axis=0)
+        blocks = layout.unpack(sorted_unique(layout.pack(spans)))  # took 0.7 s for a street's leaves
         if lo is not None:
             b_lo = blocks * self.block_size
             b_hi = b_lo + self.block_size

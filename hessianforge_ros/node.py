@@ -132,7 +132,8 @@ class MapperNode(Node):
         self._mesh_lock = threading.Lock()
         self._save_lock = threading.Lock()
         self.pacer = Pacer(min_share=ncfg.min_share)
-        self.training = TrainingWorker(self.mapper, self.cfg.trainer.steps_per_scan, self._on_training_error)
+        self.training = TrainingWorker(self.mapper, self.cfg.trainer.steps_per_scan,
+                                       self._on_training_error, self._on_applied)
 
         self.path = PathMsg()
         self.path.header.frame_id = ncfg.map_frame
@@ -207,7 +208,7 @@ class MapperNode(Node):
             self.get_logger().warning(text + more)
 
     def _on_training_error(self, exc: Exception) -> None:
-        self.warn("training", f"a training step failed: {type(exc).__name__}: {exc}")
+        self.warn("training", f"a training step or a scan's update failed: {type(exc).__name__}: {exc}")
 
     def status_line(self) -> str:
         memory = self.mapper.memory()
@@ -215,7 +216,7 @@ class MapperNode(Node):
         vertices, faces = self.mesh_size
         return (f"status: scans {self.received} received, {self.ingested} ingested ({self.thinned} "
                 f"thinned), {self.dropped} dropped, {self.malformed} malformed, {self.failed} failed, "
-                f"{self.front.in_flight} in flight | front end {1e3 * self.front_seconds:.0f} ms a scan, "
+                f"{self.front.in_flight + self.training.pending} in flight | front end {1e3 * self.front_seconds:.0f} ms a scan, "
                 f"share {self.pacer.share:.2f} | training {stats.steps_per_second():.1f} steps/s, "
                 f"{stats.steps} steps | memory {sum(memory.values()) / 2**20:.1f} MB (octree "
                 f"{memory['octree'] / 2**20:.1f} MB) | mesh {vertices} vertices, {faces} faces")
@@ -277,17 +278,10 @@ class MapperNode(Node):
                     self._publish_pose(item)
                 elif isinstance(item, UpdateResult):
                     self._stamps.pop(item.scan_id, None)
-                    update = item.update
-                    self.mapper.apply(update)
-                    self.ingested += 1
-                    self.thinned += update.share < 1.0
-                    busy = sum(v for k, v in update.seconds.items() if k != "apply")
-                    self.front_seconds = busy if self.ingested == 1 else 0.9 * self.front_seconds + 0.1 * busy
+                    busy = sum(item.update.seconds.values())
+                    self.front_seconds = busy if self.front_seconds == 0 else 0.9 * self.front_seconds + 0.1 * busy
                     self.pacer.finished(busy)
-                    if update.share < 1.0:
-                        self.warn("thinned", f"the front end is behind the sensor: scans are thinned to "
-                                             f"{update.share:.0%} of their rays ({self.thinned} so far)")
-                    self.training.scans_added()
+                    self.training.add(item.update)
                 elif isinstance(item, Failure):
                     self._stamps.pop(item.scan_id, None)
                     self.failed += 1
@@ -296,6 +290,14 @@ class MapperNode(Node):
             except Exception as exc:
                 self.failed += 1
                 self.warn("apply", f"a scan could not be mapped: {type(exc).__name__}: {exc}")
+
+    def _on_applied(self, update) -> None:
+        """A scan's update is in the map (the training thread)."""
+        self.ingested += 1
+        if update.share < 1.0:
+            self.thinned += 1
+            self.warn("thinned", f"the front end is behind the sensor: scans are thinned to "
+                                 f"{update.share:.0%} of their rays ({self.thinned} so far)")
 
     def _publish_pose(self, result: PoseResult) -> None:
         ncfg = self.cfg.node
@@ -331,7 +333,7 @@ class MapperNode(Node):
         if not self.mapped() or steps == self._meshed_at_steps:
             return
         started = time.monotonic()
-        mesh = self.mapper.local_mesh()
+        mesh = self.mapper.local_mesh(resolution=self.cfg.node.mesh_resolution)
         stamp = time_to_seconds(self._last_stamp) if self._last_stamp is not None else 0.0
         markers, self._marker_ids = mesh_to_markers(
             mesh.vertices, mesh.faces, self.cfg.node.map_frame, stamp,

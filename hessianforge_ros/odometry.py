@@ -108,11 +108,17 @@ class Odometry:
 
         Args: points (N,3) sensor frame (m); times (N,) per-point seconds relative to the scan stamp,
         or None.
-        Returns: pose (4,4) T_world_lidar; the deskewed points (N,3) in the sensor frame at the pose's
-        time (KISS-ICP applies its range limits to the registration only); and that time (s,
-        relative to the stamp): the end of the sweep, max(times), when deskewing, else 0.
+        Returns: pose (4,4) T_world_lidar; the deskewed finite points (M,3) in the sensor frame at
+        the pose's time (KISS-ICP applies its range limits to the registration only); and that time
+        (s, relative to the stamp): the end of the sweep, max(times), when deskewing, else 0.
+        Raises ValueError for a scan without a finite point.
         """
         pts = np.ascontiguousarray(points, dtype=np.float64)
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.all():
+            pts, times = pts[finite], (None if times is None else np.asarray(times)[finite])
+        if len(pts) == 0:
+            raise ValueError("the scan has no finite point")
         if times is not None and self.cfg.deskew and len(times) and np.ptp(times) > 0:
             t = np.asarray(times, dtype=np.float64)
             frame = deskew(pts, (t - t.min()) / np.ptp(t), self.icp.last_delta)

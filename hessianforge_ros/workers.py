@@ -370,29 +370,60 @@ def _yield_to_others() -> None:
 
 
 class TrainingWorker(threading.Thread):
-    """Optimiser steps on the replay buffer: continuously while scans come in, and after they stop
-    until the node has run ``steps_per_scan`` steps for every scan ingested (the offline
-    schedule's total); then it rests until the next scan."""
+    """The one thread that changes the map: it writes each scan's update into it (``add``), and
+    runs optimiser steps on the replay buffer, continuously while scans come in and after they
+    stop until it has run ``steps_per_scan`` steps for every scan ingested (the offline schedule's
+    total); then it rests until the next scan.
 
-    def __init__(self, mapper, steps_per_scan: int, on_error):
+    Updates are applied between two steps, so they never wait for the training lock: written by
+    another thread, they waited for it behind step after step (the lock is not fair), and at
+    10 Hz two thirds of a drive's scans were still unapplied when it ended.
+    """
+
+    def __init__(self, mapper, steps_per_scan: int, on_error, on_applied=None):
         super().__init__(name="training", daemon=True)
         self.mapper = mapper
         self.steps_per_scan = steps_per_scan
-        self.on_error = on_error  # called with the exception of a failed step
+        self.on_error = on_error  # called with the exception of a failed step or update
+        self.on_applied = on_applied  # called with each update once it is in the map
         self.steps = 0
         self.failed = 0
         self._budget = 0
+        self._updates: collections.deque = collections.deque()
         self._wake = threading.Event()
         self._halt = threading.Event()
+
+    def add(self, update) -> None:
+        """Queue a scan's update (``ingest.ScanUpdate``) for the map."""
+        self._updates.append(update)
+        self._wake.set()
 
     def scans_added(self, count: int = 1) -> None:
         """``count`` scans joined the map: that many more scans' worth of steps."""
         self._budget += count * self.steps_per_scan
         self._wake.set()
 
+    @property
+    def pending(self) -> int:
+        """Updates waiting to be applied."""
+        return len(self._updates)
+
+    def _apply_pending(self) -> None:
+        while self._updates:
+            update = self._updates.popleft()
+            try:
+                self.mapper.apply(update)
+            except Exception as exc:  # a bad update must not end training
+                self.on_error(exc)
+                continue
+            self.scans_added()
+            if self.on_applied is not None:
+                self.on_applied(update)
+
     def run(self) -> None:
         _yield_to_others()
         while not self._halt.is_set():
+            self._apply_pending()
             if self._budget <= 0:
                 self._wake.wait(0.5)
                 self._wake.clear()
@@ -407,9 +438,10 @@ class TrainingWorker(threading.Thread):
                 self.failed += 1
                 self.on_error(exc)
                 self._budget = max(0, self._budget - 1)
+        self._apply_pending()  # what came before the stop still joins the map
 
     def stop(self, timeout: float | None = None) -> bool:
-        """Stop after the step at hand. True when stopped."""
+        """Stop after the step at hand (updates queued before are applied). True when stopped."""
         self._halt.set()
         self._wake.set()
         self.join(timeout)
