@@ -18,7 +18,7 @@ export PYTHONUNBUFFERED := 1
 # Run a command inside the venv with the colcon install sourced.
 IN_ENV = source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VENV) && source install/setup.bash &&
 
-DEMO_DIR := bags/demo
+DEMO_DIR := bags/demo_street
 DEMO_OUT := out/demo
 
 .PHONY: help venv build test test-all demo bench bench-quality clean

@@ -250,6 +250,18 @@ def test_flat_region_mask_finds_planes(as_points):
     assert not mask[500:].any()
 
 
+def test_observed_part_keeps_the_ground_truth_near_hits():
+    # hits over the left half of the unit square only: its right half was never observed
+    rng = np.random.default_rng(0)
+    hits = np.column_stack([rng.uniform(0, 0.4, 500), rng.uniform(-0.5, 0.5, 500), np.zeros(500)])
+    kept = metrics.observed_part(square(1.0, x_range=(0.0, 1.0)), np.vstack([hits, [np.nan, 0, 0]]), radius=0.05,
+                                 samples=20_000)
+    assert kept[:, 0].max() < 0.46
+    assert 0.40 < len(kept) / 20_000 < 0.47  # the left 0.4 m and its 5 cm fringe
+    with pytest.raises(metrics.EvalInputError, match="no finite hit"):
+        metrics.observed_part(square(), np.full((3, 3), np.nan))
+
+
 # ------------------------------------------------------------------------------- figures
 
 
@@ -264,6 +276,24 @@ def test_side_by_side_png(tmp_path):
     assert [p.name for p in out.parent.iterdir()] == ["bench.png"]  # no temporary left
     with pytest.raises(ValueError, match="errors"):
         metrics.render_error_png(points, np.zeros(3), tmp_path / "x.png")
+
+
+def test_shaded_render_png(tmp_path):
+    from hessianforge_ros.render import render_mesh_png
+    out = tmp_path / "shaded.png"
+    render_mesh_png(trimesh.creation.icosphere(2), out, width=200, samples=50_000, title="sphere")
+    image = plt_imread(out)
+    assert [p.name for p in tmp_path.iterdir()] == ["shaded.png"]
+    lit = (image[..., :3] < 0.99).any(axis=2)
+    assert 0.2 < lit.mean() < 0.95  # the sphere fills part of the frame, not all of it
+    assert image[..., :3][lit].std() > 0.02  # shaded, not flat
+    with pytest.raises(ValueError, match="no faces"):
+        render_mesh_png(trimesh.Trimesh(), tmp_path / "empty.png")
+
+
+def plt_imread(path):
+    import matplotlib.image
+    return matplotlib.image.imread(path)
 
 
 # ------------------------------------------------------------------------------- command line
