@@ -21,13 +21,14 @@ IN_ENV = source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VEN
 DEMO_DIR := bags/demo_street
 DEMO_OUT := out/demo
 
-.PHONY: help venv build test test-all demo bench bench-quality clean
+.PHONY: help venv build test test-all demo bench bench-online bench-quality clean
 
 help:
 	@echo "make demo      simulate a street, bag it, replay it into the mapper node, save the mesh"
 	@echo "make test      set up everything, build, run the default test suite (< 15 min on 2 cores)"
 	@echo "make test-all  also the slow tests"
 	@echo "make bench     the speed benchmarks (print tables, write JSON under out/bench)"
+	@echo "make bench-online   the node on a street replayed at 10 Hz against the same scans mapped offline"
 	@echo "make bench-quality  the reconstruction-quality table (ablation rows and baselines)"
 
 $(STAMP): requirements.txt
@@ -67,6 +68,9 @@ $(BENCH_STAMP): $(STAMP) requirements-bench.txt
 
 bench: build
 	$(IN_ENV) for b in engine mesher refine node; do python bench/bench_$$b.py --out out/bench || exit 1; done
+
+bench-online: build
+	$(IN_ENV) python bench/bench_online.py --out out/bench_online
 
 # The README's quality table (~46 min on 2 cores: two rows at a time, one per core); bench_quality.py --help for full-size runs.
 bench-quality: build $(BENCH_STAMP)

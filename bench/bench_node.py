@@ -120,7 +120,7 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
     truth = np.linalg.inv(TRAJECTORY.pose(t_ref)) @ TRAJECTORY.pose(t_last)
     estimate = np.linalg.inv(pose_ref) @ pose_last
     started = time.perf_counter()
-    mesh = mapper.local_mesh()
+    mesh = mapper.local_mesh(resolution=cfg.node.mesh_resolution)  # as the node publishes it
     mesh_s = time.perf_counter() - started
     markers_s = publish_s = None
     try:

@@ -207,7 +207,9 @@ class NodeConfig:
                           "behind (thinning)", min=0.0, max=1.0, min_exclusive=True)
     shutdown_timeout: float = _f(15.0, "seconds a stop signal leaves for the scans in flight and the "
                                  "final steps; the save follows", min=0.0)
-    mesh_period: float = _f(2.0, "seconds between mesh publications", min=0.0, min_exclusive=True)
+    mesh_period: float = _f(2.0, "seconds between mesh publications, at least: a meshing that takes "
+                            "s seconds is followed by the next 4 s later at the soonest (meshing "
+                            "takes at most a quarter of the time)", min=0.0, min_exclusive=True)
     mesh_resolution: float = _f(0.0, "grid step (m) of the published mesh; 0: mesher.resolution (the "
                                 "saved mesh always has that)", min=0.0)
     status_period: float = _f(5.0, "seconds between status log lines", min=0.0, min_exclusive=True)

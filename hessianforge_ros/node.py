@@ -20,12 +20,13 @@ checkpoint map.pt and poses.txt there (continue later with ``node.map_file``). B
 
 Every scan is ingested. The scan callback only decodes the cloud and hands it to the front-end
 process; it never waits. A results thread publishes each pose as soon as the front end has it and
-writes each scan's update into the map. When the front end falls behind the sensor, the next scans
+queues each scan's update for the training thread, which writes it into the map between steps. When the front end falls behind the sensor, the next scans
 are thinned (``workers.Pacer``: a share of their rays is ingested, never less than
 ``node.min_share``), not dropped; only a scan arriving with ``node.max_in_flight`` still in the
 front end is dropped. The training thread steps on the replay buffer continuously while scans
 come, then until it has run ``trainer.steps_per_scan`` steps per scan ingested, then rests. The
-mesh timer (``node.mesh_period``) re-meshes around the sensor when the field changed and someone
+meshing thread (``workers.MeshWorker``, every ``node.mesh_period`` s, at training's priority and
+at most a quarter of the time) re-meshes around the sensor when the field changed and someone
 subscribes to ``~/mesh``; otherwise it does nothing, and the CPU learns.
 
 Bad input never stops the node: a malformed PointCloud2 (missing fields, inconsistent sizes,
@@ -58,7 +59,7 @@ from pathlib import Path
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
@@ -74,7 +75,8 @@ from .config import PROFILES, MapperConfig, config_from_flat, resolve_profile, s
 from .device import pick_device
 from .mapper import Mapper
 from .runtime import keep_freed_memory
-from .workers import Failure, FrontEndProcess, Pacer, PoseResult, Throttle, TrainingWorker, UpdateResult
+from .workers import (Failure, FrontEndProcess, MeshWorker, Pacer, PoseResult, Throttle, TrainingWorker,
+                      UpdateResult)
 
 NODE_NAME = "mapper"
 # Parameters every rclpy node may carry; they are not mapper settings.
@@ -129,7 +131,6 @@ class MapperNode(Node):
         self._closing = False
         self._throttle = Throttle()
         self._scan_lock = threading.Lock()
-        self._mesh_lock = threading.Lock()
         self._save_lock = threading.Lock()
         self.pacer = Pacer(min_share=ncfg.min_share)
         self.training = TrainingWorker(self.mapper, self.cfg.trainer.steps_per_scan,
@@ -148,8 +149,6 @@ class MapperNode(Node):
             self.path_pub.publish(self.path)
         self.create_subscription(PointCloud2, ncfg.input_topic, self._on_cloud, qos_profile_sensor_data,
                                  callback_group=MutuallyExclusiveCallbackGroup())
-        # Reentrant on purpose: a tick during a long meshing runs and is skipped at once.
-        self.create_timer(ncfg.mesh_period, self._on_mesh_timer, callback_group=ReentrantCallbackGroup())
         self.create_timer(ncfg.status_period, self.log_status, callback_group=MutuallyExclusiveCallbackGroup())
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, "~/save_mesh", self._on_save_mesh, callback_group=services)
@@ -159,6 +158,9 @@ class MapperNode(Node):
         self.results = threading.Thread(target=self._consume, name="front end results", daemon=True)
         self.results.start()
         self.training.start()
+        self.meshing = MeshWorker(self._mesh_if_watched, ncfg.mesh_period,
+                                  lambda exc: self.warn("mesh", f"meshing failed: {type(exc).__name__}: {exc}"))
+        self.meshing.start()
         t = self.cfg.trainer
         self.get_logger().info(
             f"mapping {self.resolve_topic_name(ncfg.input_topic)} -> "
@@ -316,16 +318,10 @@ class MapperNode(Node):
         self.path_pub.publish(self.path)
 
     # ------------------------------------------------------------------ mesh
-    def _on_mesh_timer(self) -> None:
-        if self._closing or not self._mesh_lock.acquire(blocking=False):
-            return  # the previous meshing still runs: skip this tick
-        try:
-            if self.mesh_pub.get_subscription_count() > 0:
-                self.publish_mesh()
-        except Exception as exc:
-            self.warn("mesh", f"meshing failed: {type(exc).__name__}: {exc}")
-        finally:
-            self._mesh_lock.release()
+    def _mesh_if_watched(self) -> None:
+        """The meshing thread's work: a mesh only while someone subscribes to it."""
+        if not self._closing and self.mesh_pub.get_subscription_count() > 0:
+            self.publish_mesh()
 
     def publish_mesh(self) -> None:
         """Re-mesh around the sensor and publish the markers, if the field changed."""
@@ -434,7 +430,8 @@ class MapperNode(Node):
         final save failed)."""
         deadline = time.monotonic() + self.cfg.node.shutdown_timeout
         self._closing = True
-        for lock in (self._scan_lock, self._mesh_lock, self._save_lock):
+        self.meshing.stop()  # waits for a meshing in progress
+        for lock in (self._scan_lock, self._save_lock):
             with lock:  # wait for a callback still running
                 pass
         if self.front.in_flight:

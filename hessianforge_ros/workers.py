@@ -1,5 +1,5 @@
 """The node's plumbing, free of ROS: the front-end process, the pacing of thinning, the training
-thread, and throttled warnings.
+and meshing threads, and throttled warnings.
 
 On two cores the scan side and training each need one: the front end (KISS-ICP and preparing a
 scan's update, about 60-90 ms a 124k-point scan) and training (a step every 70-80 ms). As threads
@@ -356,15 +356,16 @@ class Pacer:
 # ---------------------------------------------------------------------------------- training
 
 
-TRAINING_NICENESS = 10  # the training thread yields the CPU to the front end, DDS and services
+BACKGROUND_NICENESS = 10  # training and meshing yield the CPU to the front end, DDS and services
 
 
 def _yield_to_others() -> None:
-    """Lower the calling thread's scheduling priority (Linux: per thread), so that training takes
-    the CPU that the front end, DDS and the node's callbacks leave: measured with a replayed bag
-    at 10 Hz on 2 cores, the front end otherwise lost half its core and a backlog of scans grew."""
+    """Lower the calling thread's scheduling priority (Linux: per thread), so that training and
+    meshing take the CPU that the front end, DDS and the node's callbacks leave: measured with a
+    replayed bag at 10 Hz on 2 cores, the front end otherwise lost half its core and a backlog of
+    scans grew."""
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), TRAINING_NICENESS)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICENESS)
     except (AttributeError, OSError):  # not Linux, or not permitted: train at the same priority
         pass
 
@@ -446,3 +447,54 @@ class TrainingWorker(threading.Thread):
         self._wake.set()
         self.join(timeout)
         return not self.is_alive()
+
+
+# ---------------------------------------------------------------------------------- meshing
+
+
+class MeshWorker(threading.Thread):
+    """Runs ``work()`` (re-mesh and publish) every ``period`` seconds, at the priority training
+    has, and never for more than ``duty`` of the time: after a meshing of ``s`` seconds the next
+    starts ``max(period, s / duty)`` after the last began.
+
+    On a ROS timer (an executor thread at normal priority), meshing beside the niced training
+    thread took its core: at 10 Hz on 2 cores, training ran 17 steps in 6 s while a local mesh
+    ran. At one priority the two share the core; the duty bound keeps a slow mesh (a large box,
+    a fine grid on a CPU) from taking more than its share of training's time.
+    """
+
+    def __init__(self, work, period: float, on_error, duty: float = 0.25, clock=time.monotonic):
+        super().__init__(name="meshing", daemon=True)
+        if period <= 0 or not 0 < duty <= 1:
+            raise ValueError(f"MeshWorker needs period > 0 and duty in (0, 1], got {period}, {duty}")
+        self.work, self.period, self.duty = work, period, duty
+        self.on_error = on_error  # called with the exception of a failed meshing
+        self.clock = clock
+        self.last_seconds = 0.0  # how long the latest meshing took
+        self._halt = threading.Event()
+        self._busy = threading.Lock()
+
+    def next_wait(self) -> float:
+        """Seconds from the start of the latest meshing to the start of the next."""
+        return max(self.period, self.last_seconds / self.duty)
+
+    def run(self) -> None:
+        _yield_to_others()
+        while not self._halt.wait(max(0.0, self.next_wait() - self.last_seconds)):
+            started = self.clock()
+            with self._busy:
+                if self._halt.is_set():
+                    break
+                try:
+                    self.work()
+                except Exception as exc:  # a failed meshing must not end meshing
+                    self.on_error(exc)
+            self.last_seconds = self.clock() - started
+
+    def stop(self, timeout: float | None = None) -> bool:
+        """No meshing after this; waits (up to ``timeout``) for one in progress. True when idle."""
+        self._halt.set()
+        if not self._busy.acquire(timeout=-1 if timeout is None else timeout):
+            return False
+        self._busy.release()
+        return True

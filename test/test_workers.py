@@ -1,13 +1,15 @@
-"""The node's plumbing without ROS: throttled warnings, thinning, the training thread, the
-front-end process."""
+"""The node's plumbing without ROS: throttled warnings, thinning, the training and meshing
+threads, the front-end process."""
+import os
+import threading
 import time
 
 import numpy as np
 
 import scenes
 from hessianforge_ros.config import config_from_flat
-from hessianforge_ros.workers import (Failure, FrontEndProcess, Pacer, PoseResult, Throttle,
-                                      TrainingWorker, UpdateResult)
+from hessianforge_ros.workers import (BACKGROUND_NICENESS, Failure, FrontEndProcess, MeshWorker,
+                                      Pacer, PoseResult, Throttle, TrainingWorker, UpdateResult)
 
 
 def test_throttle_admits_one_message_per_kind_and_period():
@@ -91,6 +93,50 @@ def test_training_worker_waits_while_there_is_nothing_to_train_on():
         assert _wait(lambda: worker.steps == 5)
     finally:
         assert worker.stop(timeout=10.0)
+
+
+def test_mesh_worker_keeps_its_period_and_its_duty_and_survives_a_failure():
+    starts, errors, niceness = [], [], []
+    work_s = [0.01]
+
+    def work():
+        starts.append(time.monotonic())
+        niceness.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        time.sleep(work_s[0])
+        if len(starts) == 2:
+            raise RuntimeError("no field")
+
+    worker = MeshWorker(work, period=0.05, on_error=errors.append, duty=0.25)
+    worker.start()
+    try:
+        assert _wait(lambda: len(starts) >= 5)
+        assert len(errors) == 1 and "no field" in str(errors[0])  # and meshing went on
+        gaps = np.diff(starts)
+        assert gaps.min() > 0.045  # the period while meshing is quick
+        work_s[0] = 0.1  # now slow: 0.1 s of meshing is followed by 0.3 s of rest
+        count = len(starts)
+        assert _wait(lambda: len(starts) >= count + 4)
+        assert np.diff(starts[count:]).min() > 0.38
+        assert min(niceness) >= BACKGROUND_NICENESS  # beneath the front end, as training
+    finally:
+        assert worker.stop(timeout=10.0)
+    count = len(starts)
+    time.sleep(0.5)
+    assert len(starts) == count  # stopped for good
+
+
+def test_mesh_worker_stop_waits_for_the_meshing_in_progress():
+    inside, done = threading.Event(), []
+
+    def work():
+        inside.set()
+        time.sleep(0.3)
+        done.append(True)
+
+    worker = MeshWorker(work, period=0.01, on_error=print)
+    worker.start()
+    assert inside.wait(10.0)
+    assert worker.stop(timeout=10.0) and done == [True]
 
 
 def _results(front, count, timeout=120.0):
