@@ -203,8 +203,8 @@ class NodeConfig:
                       choices=["auto", "cpu", "paper"])
     max_in_flight: int = _f(8, "scans the front end may hold; a scan arriving beyond that is dropped "
                             "(counted); the node thins scans long before", min=1)
-    min_share: float = _f(0.1, "smallest share of a scan's rays ingested when the front end falls "
-                          "behind (thinning)", min=0.0, max=1.0, min_exclusive=True)
+    min_share: float = _f(0.1, "smallest share of a scan's hits walked when the front end falls "
+                          "behind (thinning; as many rays are drawn for training)", min=0.0, max=1.0, min_exclusive=True)
     shutdown_timeout: float = _f(15.0, "seconds a stop signal leaves for the scans in flight and the "
                                  "final steps; the save follows", min=0.0)
     mesh_period: float = _f(2.0, "seconds between mesh publications, at least: a meshing that takes "

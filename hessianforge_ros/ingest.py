@@ -16,8 +16,14 @@ Leaves are found by walking rays cell by cell (``raycast.ray_cells``). Rays whos
 cube run within its edge of each other and cross the same leaves but for slivers, so one ray per
 cube is walked (``scan_leaves``).
 
-A ``share`` below 1 thins the scan (fewer rays drawn, below a half also fewer hits walked), the
-node's way to keep up when ingestion falls behind, instead of dropping scans.
+A ``share`` below 1 thins the scan, the node's way to keep up when ingestion falls behind, instead
+of dropping scans: only that share of its hits is walked (for the leaves, the seen-free marks and
+the normals' neighbourhoods), while as many rays as ever are drawn for training, from the hits
+walked. The rays drawn are what the map's coverage needs and cost little (their samples 1 ms a
+scan); walking the hits costs the most. On a 100-scan street with 222 training steps, a share of
+0.2 cost 39 ms a scan in these stages and scored F 54.5 % (recall 43.0 %); thinning the rays
+drawn as well (the node's first rule) cost 41 ms and scored F 39.1 % (recall 26.1 %); every hit
+and ray, F 57.2 %.
 """
 from __future__ import annotations
 
@@ -94,21 +100,20 @@ class Ingestor:
     # ------------------------------------------------------------------ the scan alone
     def prepare(self, points_world: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:
         """Leaves, marks and samples of a posed scan: points_world (N,3) m, origin (3,) m; ``share``
-        in (0, 1] of the scan ingested (thinning): ``share`` of the rays drawn for training, and
-        ``min(1, 2 share)`` of the hits for the leaves and marks (the rays drawn cost the most;
-        the leaves are the map's coverage)."""
+        in (0, 1] of the scan's hits walked (thinning); ``sampling.rays_per_scan`` rays are drawn
+        from them whatever the share."""
         clock = _Clock()
         sc = self.cfg.sampling
         points = np.asarray(points_world, dtype=np.float32)
         origin = np.asarray(origin, dtype=np.float64).reshape(3)
         hits = points[valid_rays(points, origin, sc)]
-        if 2.0 * share < 1.0:
-            hits = hits[pick_rays(len(hits), max(1, int(round(2.0 * share * len(hits)))), self.rng)]
+        if share < 1.0:
+            hits = hits[pick_rays(len(hits), max(1, int(round(share * len(hits)))), self.rng)]
         traced = hits[first_per_cube(hits, 0.25 * self.leaf)]
         clock.tick("select")
         leaves, seen = scan_leaves(traced, origin, self.leaf, sc.surface_sigma, self.depth, self.margin)
         clock.tick("leaves")
-        wanted = max(1, int(round(share * sc.rays_per_scan)))
+        wanted = sc.rays_per_scan
         if sc.ray_stratum > 0:  # one hit per cube drawn first: rays spread over the surface seen
             pool = traced[first_per_cube(traced, sc.ray_stratum)]
             drawn = pool[pick_rays(len(pool), wanted, self.rng)]

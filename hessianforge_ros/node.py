@@ -20,10 +20,11 @@ checkpoint map.pt and poses.txt there (continue later with ``node.map_file``). B
 
 Every scan is ingested. The scan callback only decodes the cloud and hands it to the front-end
 process; it never waits. A results thread publishes each pose as soon as the front end has it and
-queues each scan's update for the training thread, which writes it into the map between steps. When the front end falls behind the sensor, the next scans
-are thinned (``workers.Pacer``: a share of their rays is ingested, never less than
-``node.min_share``), not dropped; only a scan arriving with ``node.max_in_flight`` still in the
-front end is dropped. The training thread steps on the replay buffer continuously while scans
+queues each scan's update for the training thread, which writes it into the map between steps.
+The node subscribes once the front-end process has started. When the front end falls behind the
+sensor, the next scans are thinned (``workers.Pacer``: a share of their hits is walked, never
+less than ``node.min_share``, and as many rays drawn), not dropped; only a scan arriving with
+``node.max_in_flight`` still in the front end is dropped. The training thread steps on the replay buffer continuously while scans
 come, then until it has run ``trainer.steps_per_scan`` steps per scan ingested, then rests. The
 meshing thread (``workers.MeshWorker``, every ``node.mesh_period`` s, at training's priority and
 at most a quarter of the time) re-meshes around the sensor when the field changed and someone
@@ -79,6 +80,7 @@ from .workers import (Failure, FrontEndProcess, MeshWorker, Pacer, PoseResult, T
                       UpdateResult)
 
 NODE_NAME = "mapper"
+FRONT_END_START_S = 120.0  # seconds the front-end process may take to start
 # Parameters every rclpy node may carry; they are not mapper settings.
 ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
 ROS_OWN_PREFIXES = ("qos_overrides.",)
@@ -147,6 +149,11 @@ class MapperNode(Node):
         if self.path.poses:
             self.path.header.stamp = self.path.poses[-1].header.stamp
             self.path_pub.publish(self.path)
+        # subscribe once the front end can take scans: those of its first seconds (starting,
+        # compiling its kernels) piled up and were dropped
+        if not self.front.ready.wait(FRONT_END_START_S) or not self.front.alive:
+            self.front.close()
+            raise RuntimeError(f"the front-end process did not start within {FRONT_END_START_S:.0f} s")
         self.create_subscription(PointCloud2, ncfg.input_topic, self._on_cloud, qos_profile_sensor_data,
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(ncfg.status_period, self.log_status, callback_group=MutuallyExclusiveCallbackGroup())

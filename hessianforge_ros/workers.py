@@ -314,7 +314,7 @@ class FrontEndProcess:
 
 
 class Pacer:
-    """The share of a scan's rays to ingest, so that the front end keeps up with the sensor.
+    """The share of a scan's hits to walk (``Ingestor.prepare``), so that the front end keeps up with the sensor.
 
     After each scan the front end's busy time is compared with the time between scans: above
     ``target`` of it the share shrinks, below it grows back, halfway to the share that would meet

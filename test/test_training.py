@@ -217,6 +217,20 @@ def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free(one_scan):
     assert not octree.seen_free(hits[valid] + 2.0 * ray[valid] / r[valid]).all()
 
 
+def test_a_thinned_scan_walks_fewer_hits_but_draws_as_many_rays():
+    # thinning saves the walk of the hits (leaves, marks, neighbourhoods); the rays drawn for
+    # training are what coverage needs and stay
+    origin = TRAJECTORY[2]
+    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
+    full = engine(**{"sampling.rays_per_scan": 300}).prepare(noisy, origin, 1.0)
+    thin = engine(**{"sampling.rays_per_scan": 300}).prepare(noisy, origin, 0.3)
+    assert thin.share == 0.3 and full.share == 1.0
+    assert thin.rays == full.rays == 300
+    assert abs(thin.hits - 0.3 * full.hits) <= 1
+    assert len(thin.leaves) < len(full.leaves)
+    assert np.isin(thin.leaves, full.leaves).mean() > 0.99  # the same surface, sparser walked
+
+
 def test_first_per_cube_keeps_the_first_point_of_each_cube_in_input_order():
     pts = np.array([[0.01, 0.0, 0.0], [5.0, 5.0, 5.0], [0.04, 0.02, 0.03], [-0.01, 0.0, 0.0],
                     [5.04, 5.01, 5.0], [0.06, 0.0, 0.0]])

@@ -168,7 +168,7 @@ def test_front_end_process_poses_and_prepares_scans_in_order_and_survives_a_bad_
         updates = [i.update for i in items if isinstance(i, UpdateResult)]
         assert updates[0].share == 1.0 and updates[1].share == 0.5
         assert len(updates[0].leaves) > 100 and len(updates[0].samples) > 0
-        assert updates[1].rays == 250  # half of rays_per_scan
+        assert updates[1].rays == 500  # as many rays drawn from half the hits
         assert front.in_flight == 0
         state = front.state()
         assert len(state["hit_map"]) > 0
