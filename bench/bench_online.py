@@ -13,8 +13,9 @@ Run it in the built environment (``make bench-online``). It
    front-end process;
 3. stops the node right after the last scan (SIGINT): it ingests what is in flight, runs its final
    steps within ``node.shutdown_timeout`` and saves mesh.ply;
-4. maps the same scans offline with ``map`` and the same settings, with unlimited time
-   (``trainer.steps_per_scan`` steps a scan, then the final steps), odometry poses;
+4. maps the same scans offline with ``map`` and the same settings, odometry poses: once with as
+   many training steps as the node took (its compute), once with unlimited time
+   (``trainer.steps_per_scan`` steps a scan, then the final steps);
 5. scores both meshes, in the ground truth's frame, against the ground truth the scans observed
    (sampled within 0.5 m of a hit: ``metrics.observed_part``), F-score at 10 cm.
 
@@ -189,6 +190,18 @@ def run_online(seq: Path, settings: Path, out: Path, env: dict) -> dict:
                                "count": len(delays)}}
 
 
+def run_offline(seq: Path, settings: Path, out: Path, env: dict, overrides: list[str]) -> dict:
+    """``map`` on the same scans and settings (odometry poses), with ``overrides`` (KEY=VALUE)."""
+    started = time.perf_counter()
+    done = subprocess.run([str(LIB / "map"), str(seq), "--params", str(settings), "--poses", "odometry",
+                           "--out", str(out), *[x for o in overrides for x in ("--set", o)]],
+                          capture_output=True, text=True, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"map failed:\n{done.stderr[-3000:]}")
+    run = json.loads((out / "run.json").read_text())
+    return {"time_s": time.perf_counter() - started, "steps": run["steps"], "peak_rss_mb": run["peak_rss_mb"]}
+
+
 def anchor_of(seq: KittiSequence) -> np.ndarray:
     """T_world_odometry: the ground truth at the first pose's time (odometry deskews to the end of
     the first sweep)."""
@@ -250,27 +263,28 @@ def main(argv=None) -> int:
     print(f"online: replaying {args.frames} scans at 10 Hz into the node (settings: {profile})", flush=True)
     online = run_online(seq_dir, settings, args.out / "online", env)
     print(json.dumps(online), flush=True)
-    offline = None
+    offline = same_steps = None
     if not args.skip_offline:
+        # the node's compute: its steps during the drive spread over the scans, the rest final
+        per_scan = max(1, round(online["steps_online"] / max(1, online["ingested"])))
+        final = max(0, online["steps_online"] + online["final_steps"] - per_scan * args.frames)
+        print(f"offline: map with the same settings and the node's steps ({per_scan} a scan, "
+              f"{final} final)", flush=True)
+        same_steps = run_offline(seq_dir, settings, args.out / "offline_same_steps", env,
+                                 [f"trainer.steps_per_scan={per_scan}", f"trainer.final_steps={final}"])
         print("offline: map with the same settings, unlimited time", flush=True)
-        started = time.perf_counter()
-        done = subprocess.run([str(LIB / "map"), str(seq_dir), "--params", str(settings), "--poses",
-                               "odometry", "--out", str(args.out / "offline")],
-                              capture_output=True, text=True, env=env)
-        if done.returncode != 0:
-            raise RuntimeError(f"map failed:\n{done.stderr[-3000:]}")
-        run = json.loads((args.out / "offline" / "run.json").read_text())
-        offline = {"time_s": time.perf_counter() - started, "steps": run["steps"],
-                   "peak_rss_mb": run["peak_rss_mb"]}
+        offline = run_offline(seq_dir, settings, args.out / "offline", env, [])
 
     seq = KittiSequence(seq_dir)
     gt = metrics.load_mesh(seq_dir / "gt_mesh.ply")
     gt_points = metrics.observed_part(gt, hits_of(seq))
     online["metrics"] = score(args.out / "online" / "mesh.ply", anchor_of(seq), gt_points)
-    if offline is not None:
-        offline["metrics"] = score(args.out / "offline" / "mesh.ply", None, gt_points)
+    for run, folder in ((same_steps, "offline_same_steps"), (offline, "offline")):
+        if run is not None:
+            run["metrics"] = score(args.out / folder / "mesh.ply", None, gt_points)
 
-    rows = [("online (node, 10 Hz)", online), ("offline (map, unlimited time)", offline)]
+    rows = [("online (node, 10 Hz)", online), ("offline (map, the node's steps)", same_steps),
+            ("offline (map, unlimited time)", offline)]
     lines = ["| run | scans in / ingested / thinned / dropped | steps | steps/s | pose->mesh s | "
              "peak MB | acc. cm | comp. cm | C-L1 m | prec. % | rec. % | F % |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -292,7 +306,7 @@ def main(argv=None) -> int:
     atomic.write_text(args.out / "online.md", table + "\n")
     atomic.write_text(args.out / "online.json", json.dumps(
         {"frames": args.frames, "seed": args.seed, "columns": args.columns, "settings": flat,
-         "profile": profile, "online": online, "offline": offline,
+         "profile": profile, "online": online, "offline_same_steps": same_steps, "offline": offline,
          "observed_gt_points": int(len(gt_points))}, indent=2) + "\n")
     print(f"wrote {args.out / 'online.json'} and {args.out / 'online.md'}")
     return 0

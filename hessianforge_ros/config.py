@@ -205,8 +205,9 @@ class NodeConfig:
                             "(counted); the node thins scans long before", min=1)
     min_share: float = _f(0.1, "smallest share of a scan's hits walked when the front end falls "
                           "behind (thinning; as many rays are drawn for training)", min=0.0, max=1.0, min_exclusive=True)
-    shutdown_timeout: float = _f(15.0, "seconds a stop signal leaves for the scans in flight and the "
-                                 "final steps; the save follows", min=0.0)
+    shutdown_timeout: float = _f(15.0, "seconds from a stop signal to the saved map: the scans in "
+                                 "flight, the final steps, the save (one that alone takes longer "
+                                 "still finishes)", min=0.0)
     mesh_period: float = _f(2.0, "seconds between mesh publications, at least: a meshing that takes "
                             "s seconds is followed by the next 4 s later at the soonest (meshing "
                             "takes at most a quarter of the time)", min=0.0, min_exclusive=True)

@@ -184,6 +184,12 @@ class Mapper:
             mesh = self.mesher.full_mesh(snapshot)
         return self.refine(mesh) if refine else mesh
 
+    def mesh_seconds(self) -> float:
+        """About how long ``save_mesh`` would take now (s), from a sample of blocks meshed."""
+        snapshot = self.trainer.snapshot()
+        with self._mesh_lock:
+            return self.mesher.estimate_seconds(snapshot)
+
     # ------------------------------------------------------------------ files
     def save_mesh(self, path: str | Path, refine: bool = True) -> trimesh.Trimesh:
         mesh = self.full_mesh(refine)

@@ -15,6 +15,8 @@ cheap path), ``full_mesh`` re-meshes everything (the save service).
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 import trimesh
@@ -26,6 +28,25 @@ from .morton import sorted_unique
 from .raycast import CellKeys
 
 OUTSIDE_VALUE = 1.0  # SDF stand-in (m) at unobserved grid points; their cells are dropped anyway
+_CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def _all_corners(mask: np.ndarray) -> np.ndarray:
+    """(G,n,n,n) per grid point -> (G,n-1,n-1,n-1) per cell: all 8 corners set."""
+    c = mask.shape[1] - 1
+    out = np.ones((mask.shape[0], c, c, c), dtype=bool)
+    for dx, dy, dz in _CORNERS:
+        out &= mask[:, dx:dx + c, dy:dy + c, dz:dz + c]
+    return out
+
+
+def _any_corner(mask: np.ndarray) -> np.ndarray:
+    """(G,n,n,n) per grid point -> (G,n-1,n-1,n-1) per cell: some corner set."""
+    c = mask.shape[1] - 1
+    out = np.zeros((mask.shape[0], c, c, c), dtype=bool)
+    for dx, dy, dz in _CORNERS:
+        out |= mask[:, dx:dx + c, dy:dy + c, dz:dz + c]
+    return out
 
 
 def _empty():
@@ -80,50 +101,53 @@ class Mesher:
 
     # ------------------------------------------------------------------ meshing
     def mesh_blocks(self, field: NeuralSDF, blocks: np.ndarray) -> dict:
-        """Mesh the given blocks -> {block key: (vertices (V,3) m, faces (F,3))} (empty blocks omitted)."""
+        """Mesh the given blocks -> {block key: (vertices (V,3) m, faces (F,3))} (empty blocks omitted).
+
+        The masks come first, from one octree lookup per grid point; the field is evaluated only
+        at the corners of candidate cells (all 8 corners fitted, one in a leaf seen free), the
+        only cells whose triangles are kept: on a street map that is 56 % of the grid points
+        inside the map.
+        """
         out = {}
-        n = self.cells + 1
+        n, c = self.cells + 1, self.cells
         per_group = max(1, self.cfg.chunk_points // (n**3))
         for g in range(0, len(blocks), per_group):
             group = blocks[g:g + per_group]
-            pts = np.concatenate([self._grid(b) for b in group])
-            grid = torch.from_numpy(pts)
-            sdf, inside = field.query(grid, chunk=self.cfg.chunk_points)
-            fitted = field.octree.support(grid) >= self.cfg.min_leaf_samples
+            grid = torch.from_numpy(np.concatenate([self._grid(b) for b in group]))
+            inside, support, seen = field.octree.leaf_state(grid)
             shape = (len(group), n, n, n)
-            if self.cfg.free_side_depth > 0:
-                seen = field.octree.seen_free(grid).cpu().numpy().reshape(shape)
-            else:
-                seen = np.ones(shape, dtype=bool)
-            sdf = sdf.cpu().numpy().reshape(shape)
-            inside = inside.cpu().numpy().reshape(shape)
-            fitted = (fitted.cpu().numpy() & inside.reshape(-1)).reshape(shape)
-            for b, values, ins, fit, free in zip(group, sdf, inside, fitted, seen & (sdf > 0)):
-                mesh = self._mesh_block(b, values, ins, fit, free)
+            fitted = (inside & (support >= self.cfg.min_leaf_samples)).cpu().numpy().reshape(shape)
+            seen = (seen.cpu().numpy().reshape(shape) if self.cfg.free_side_depth > 0
+                    else np.ones(shape, dtype=bool))
+            candidate = _all_corners(fitted) & _any_corner(seen)  # (G,c,c,c)
+            needed = np.zeros(shape, dtype=bool)
+            for dx, dy, dz in _CORNERS:
+                needed[:, dx:dx + c, dy:dy + c, dz:dz + c] |= candidate
+            at = np.flatnonzero(needed)
+            sdf = np.full(needed.size, OUTSIDE_VALUE, dtype=np.float32)
+            if at.size:
+                sdf[at] = field.query(grid[torch.from_numpy(at)], chunk=self.cfg.chunk_points)[0].cpu().numpy()
+            sdf = sdf.reshape(shape)
+            for b, values, need, cand, free in zip(group, sdf, needed, candidate, seen & (sdf > 0)):
+                mesh = self._mesh_block(b, values, need, cand, free)
                 if mesh is not None:
                     out[tuple(int(v) for v in b)] = mesh
         return out
 
-    def _mesh_block(self, block, values: np.ndarray, inside: np.ndarray, fitted: np.ndarray,
+    def _mesh_block(self, block, values: np.ndarray, needed: np.ndarray, candidate: np.ndarray,
                     free: np.ndarray):
-        """Mesh one block from its (n,n,n) grid arrays: SDF values, inside the map, in fitted
-        leaves, and free-side samples (u > 0) in leaves seen free; None when nothing is kept."""
+        """Mesh one block: SDF ``values`` (n,n,n), evaluated where ``needed`` (the corners of the
+        ``candidate`` cells (c,c,c)), free-side samples (u > 0) in leaves seen free ``free``
+        (n,n,n); None when nothing is kept. A candidate cell keeps its triangles when one of its
+        corners is free."""
         c = self.cells
-        observed = np.ones((c, c, c), dtype=bool)
-        any_free = np.zeros((c, c, c), dtype=bool)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    observed &= fitted[dx:dx + c, dy:dy + c, dz:dz + c]
-                    any_free |= free[dx:dx + c, dy:dy + c, dz:dz + c]
-        observed &= any_free
+        observed = candidate & _any_corner(free[None])[0]
         if not observed.any():
             return None
-        seen = values[inside]
-        if seen.min() > 0 or seen.max() < 0:  # no zero crossing among observed samples
+        evaluated = values[needed]
+        if evaluated.min() > 0 or evaluated.max() < 0:  # no zero crossing among observed samples
             return None
-        vol = np.where(inside, values, OUTSIDE_VALUE).astype(np.float32)
-        verts, faces, _, _ = marching_cubes(vol, level=0.0, gradient_direction="descent")
+        verts, faces, _, _ = marching_cubes(values, level=0.0, gradient_direction="descent")
         # Each triangle lies in one cell; keep those whose cell was observed.
         cell = np.clip(np.floor(verts[faces].mean(axis=1)).astype(np.int64), 0, c - 1)
         faces = faces[observed[cell[:, 0], cell[:, 1], cell[:, 2]]]
@@ -132,6 +156,17 @@ class Mesher:
         used, faces = np.unique(faces, return_inverse=True)
         origin = np.asarray(block) * c
         return (verts[used] + origin) * self.res, faces.reshape(-1, 3)
+
+    def estimate_seconds(self, field: NeuralSDF, sample: int = 16) -> float:
+        """Seconds a full mesh of ``field`` would take: the pace of meshing ``sample`` of its
+        blocks (spread over the map, not cached), times all its blocks."""
+        blocks = self.blocks(field)
+        if len(blocks) == 0:
+            return 0.0
+        pick = blocks[np.linspace(0, len(blocks) - 1, min(sample, len(blocks))).astype(np.int64)]
+        started = time.perf_counter()
+        self.mesh_blocks(field, pick)
+        return (time.perf_counter() - started) / len(pick) * len(blocks)
 
     # ------------------------------------------------------------------ assembly
     def _assemble(self) -> trimesh.Trimesh:

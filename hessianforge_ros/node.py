@@ -43,9 +43,10 @@ failed + in flight. ``failed`` are odometry failures, scans with no point in the
 and failures to write an update into the map.
 
 SIGINT / SIGTERM end the spin loop; within ``node.shutdown_timeout`` seconds the scans still in
-the front end are ingested and ``trainer.final_steps`` steps over the whole map settle the field
-(progress logged every ``node.status_period``), then (with ``node.save_on_shutdown`` and something
-mapped) mesh.ply and poses.txt are written once and the process exits with status 0. A second
+the front end are ingested, up to ``trainer.final_steps`` steps over the whole map settle the
+field (on every core; progress logged every ``node.status_period``; they end in time for the save,
+whose length is estimated by meshing a sample of the map), then (with ``node.save_on_shutdown``
+and something mapped) mesh.ply and poses.txt are written once and the process exits with status 0. A second
 signal cuts the final steps short (the save still happens); one during the save aborts it. Exit
 status 1 means a runtime failure (unreadable ``node.map_file``, the final save failed), 2 a bad
 setting or argument.
@@ -57,6 +58,7 @@ import threading
 import time
 from pathlib import Path
 
+import torch
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -75,12 +77,13 @@ from msg_adapters.poses import append_to_path, matrix_to_odometry, seconds_to_ti
 from .config import PROFILES, MapperConfig, config_from_flat, resolve_profile, setting_help, to_flat
 from .device import pick_device
 from .mapper import Mapper
-from .runtime import keep_freed_memory
+from .runtime import available_cores, keep_freed_memory
 from .workers import (Failure, FrontEndProcess, MeshWorker, Pacer, PoseResult, Throttle, TrainingWorker,
                       UpdateResult)
 
 NODE_NAME = "mapper"
 FRONT_END_START_S = 120.0  # seconds the front-end process may take to start
+SAVE_MARGIN = 1.3  # the save's estimate (its meshing) widened for the refinement and the writing
 # Parameters every rclpy node may carry; they are not mapper settings.
 ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
 ROS_OWN_PREFIXES = ("qos_overrides.",)
@@ -399,16 +402,18 @@ class MapperNode(Node):
         return self._answer(response, action)
 
     # ------------------------------------------------------------------ shutdown
-    def final_steps(self, deadline: float) -> None:
+    def final_steps(self, deadline: float, save_s: float = 0.0) -> None:
         """Up to ``trainer.final_steps`` replay-only steps, learning rate decayed
-        (``Trainer.consolidate``), until ``deadline`` (time.monotonic()). A signal
-        (KeyboardInterrupt) or an error ends them early; the field as it is then gets saved."""
+        (``Trainer.consolidate``), until ``deadline`` (time.monotonic()); ``save_s``: the time
+        the save after them is expected to take (s, logged). A signal (KeyboardInterrupt) or an
+        error ends them early; the field as it is then gets saved."""
         steps = self.cfg.trainer.final_steps
         if steps <= 0 or self.ingested == 0:
             return
         log, started = self.get_logger(), time.monotonic()
         log.info(f"final steps: {steps} over the whole map before saving, for at most "
-                 f"{max(0.0, deadline - started):.0f} s (a second signal skips the rest)")
+                 f"{max(0.0, deadline - started):.0f} s (a second signal skips the rest; the "
+                 f"save takes about {save_s:.0f} s)")
         progress = Throttle(self.cfg.node.status_period)
         progress.admit("final steps")  # the line above is the first of the period
         done = 0
@@ -432,9 +437,10 @@ class MapperNode(Node):
                       "saving the field as it is")
 
     def close(self) -> int:
-        """Stop taking scans, ingest those in flight and settle the field within
-        ``node.shutdown_timeout``, do the final save. Returns the exit status (0, or 1 when the
-        final save failed)."""
+        """Stop taking scans, ingest those in flight, settle the field and save it within
+        ``node.shutdown_timeout`` (the final steps end in time for the save, whose length is
+        estimated by meshing a sample of the map; a save longer than the whole timeout still
+        runs to its end). Returns the exit status (0, or 1 when the final save failed)."""
         deadline = time.monotonic() + self.cfg.node.shutdown_timeout
         self._closing = True
         self.meshing.stop()  # waits for a meshing in progress
@@ -455,7 +461,10 @@ class MapperNode(Node):
         if not self.mapped():
             self.get_logger().info("nothing mapped: no files written")
             return 0
-        self.final_steps(deadline)
+        # training and the front end are done: the final steps and the save take every core
+        torch.set_num_threads(available_cores())
+        save_s = SAVE_MARGIN * self.mapper.mesh_seconds()
+        self.final_steps(deadline - save_s, save_s)
         try:
             self.save_mesh()
             self.save_poses()

@@ -5,6 +5,7 @@
   by page (about 4 us a page here: 1 ns a byte). Raising the thresholds keeps freed blocks for
   reuse: a scan's ray walk took 25 instead of 36 ms. The process then stays at its peak footprint
   (which is what a robot must budget for anyway).
+* ``available_cores``: the cores this process may run on (its CPU affinity, not the machine's).
 * ``flush_denormals``: the decoder's softplus and its derivatives underflow to subnormal floats far
   from the surface, and the CPU computes those up to 10x slower (softplus of one 2048 x 64 batch:
   2.3 ms instead of 0.3 ms). Flushing them to zero changes values below 1e-38 only. The setting
@@ -13,6 +14,7 @@
 from __future__ import annotations
 
 import ctypes
+import os
 import threading
 
 import torch
@@ -31,6 +33,11 @@ def keep_freed_memory() -> bool:
     # 32 MiB is glibc's largest mmap threshold; blocks above it still come from the kernel
     return bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20) and mallopt(_M_TRIM_THRESHOLD, 1 << 30)
                 and mallopt(_M_TOP_PAD, 64 << 20))
+
+
+def available_cores() -> int:
+    """Cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def flush_denormals() -> None:

@@ -158,6 +158,30 @@ def test_mesh_does_not_depend_on_the_query_chunk(scene_field):
     assert np.array_equal(a.faces, b.faces)
 
 
+def test_the_field_is_evaluated_only_where_a_kept_cell_needs_it(scene_field, scene_mesh, monkeypatch):
+    evaluated = []
+    query = scene_field.query
+    monkeypatch.setattr(scene_field, "query", lambda points, chunk: evaluated.append(points) or query(points, chunk))
+    mesher = Mesher(mesher_config().mesher)
+    mesh = mesher.full_mesh(scene_field)
+    assert same_mesh(mesh, scene_mesh)
+    points = torch.cat(evaluated)
+    assert scene_field.octree.inside(points).all()
+    inside = sum(int(scene_field.octree.inside(torch.from_numpy(mesher._grid(b))).sum())
+                 for b in mesher.blocks(scene_field))
+    assert len(points) < 0.9 * inside  # allocated leaves away from the fitted, seen surface skipped
+    # every vertex lies on an edge between two evaluated grid points
+    grid = {tuple(p) for p in np.round(points.numpy() / RES).astype(np.int64)}
+    on_grid = np.round(mesh.vertices / RES)
+    edge_axis = np.argmax(np.abs(mesh.vertices / RES - on_grid), axis=1)
+    low = np.floor(mesh.vertices / RES).astype(np.int64)
+    low[np.arange(len(low)), (edge_axis + 1) % 3] = on_grid[np.arange(len(low)), (edge_axis + 1) % 3]
+    low[np.arange(len(low)), (edge_axis + 2) % 3] = on_grid[np.arange(len(low)), (edge_axis + 2) % 3]
+    assert all(tuple(v) in grid for v in low[::50])
+    assert mesher.estimate_seconds(scene_field) > 0
+    assert mesher.estimate_seconds(ExactField(mesher_config())) == 0.0  # nothing allocated
+
+
 # ---------------------------------------------------------------------------- (b) masking
 def test_no_surface_where_the_scans_never_looked():
     cfg = mesher_config()

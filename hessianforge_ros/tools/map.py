@@ -17,7 +17,6 @@ import argparse
 import collections
 import itertools
 import json
-import os
 import resource
 import sys
 import time
@@ -165,7 +164,8 @@ def main(argv=None) -> int:
         print(f"map: {args.sequence}: no such file or folder", file=sys.stderr)
         return 2
     from ..mapper import Mapper  # heavy imports (torch) after argument checks
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from ..runtime import available_cores
+    cores = available_cores()
     pipelined = cores > 1 and not args.one_process
     # a batch run takes the machine (the params' trainer.torch_threads suit the node, beside
     # odometry and DDS): training every core, the front end, in a process of its own, preparing the
