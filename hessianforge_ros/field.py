@@ -11,7 +11,7 @@ from torch import nn
 from .config import DecoderConfig, OctreeConfig
 from .decoder import make_decoder
 from .octree import FeatureOctree, Lookup
-from .runtime import flush_denormals
+from .runtime import denormals_flushed
 
 
 class NeuralSDF(nn.Module):
@@ -66,14 +66,14 @@ class NeuralSDF(nn.Module):
         Returns sdf (N,) metres, NaN outside the mapped region, and inside (N,) bool. The decoder
         only runs on inside points.
         """
-        flush_denormals()
         points = points.to(self.device_, torch.float32)
         inside = self.octree.inside(points)
         sdf = torch.full((points.shape[0],), float("nan"), device=self.device_)
         idx = torch.nonzero(inside).flatten()
-        for start in range(0, idx.numel(), chunk):
-            part = idx[start:start + chunk]
-            sdf[part] = self(points[part])[0]
+        with denormals_flushed():
+            for start in range(0, idx.numel(), chunk):
+                part = idx[start:start + chunk]
+                sdf[part] = self(points[part])[0]
         return sdf, inside
 
     def frozen_copy(self) -> "NeuralSDF":

@@ -6,13 +6,15 @@
   reuse: a scan's ray walk took 25 instead of 36 ms. The process then stays at its peak footprint
   (which is what a robot must budget for anyway).
 * ``available_cores``: the cores this process may run on (its CPU affinity, not the machine's).
-* ``flush_denormals``: the decoder's softplus and its derivatives underflow to subnormal floats far
-  from the surface, and the CPU computes those up to 10x slower (softplus of one 2048 x 64 batch:
-  2.3 ms instead of 0.3 ms). Flushing them to zero changes values below 1e-38 only. The setting
-  is per thread: every thread that runs the field calls it (once; later calls are free).
+* ``denormals_flushed``: the decoder's softplus and its derivatives underflow to subnormal floats
+  far from the surface, and the CPU computes those up to 10x slower (softplus of one 2048 x 64
+  batch: 2.3 ms instead of 0.3 ms). Inside this context they are flushed to zero (values below
+  1e-38 change). The setting is per thread and is undone on leaving: left on, it broke numerical
+  code that later ran in the same thread (scipy's KD-tree crashed the process, out of stack).
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import threading
@@ -40,8 +42,16 @@ def available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def flush_denormals() -> None:
-    """Flush subnormal floats to zero in the calling thread (once per thread)."""
-    if not getattr(_local, "flushing", False):
+@contextlib.contextmanager
+def denormals_flushed():
+    """Subnormal floats flushed to zero in the calling thread while inside (nests)."""
+    depth = getattr(_local, "depth", 0)
+    if depth == 0:
         torch.set_flush_denormal(True)
-        _local.flushing = True
+    _local.depth = depth + 1
+    try:
+        yield
+    finally:
+        _local.depth = depth
+        if depth == 0:
+            torch.set_flush_denormal(False)

@@ -36,7 +36,7 @@ from .losses import (bce_loss, eikonal_loss, fd_laplacian, hessian_energy, stenc
                      stencil_inside, stencil_points)
 from .replay_buffer import ReplayBuffer
 from .row_adam import Gathered, RowAdam
-from .runtime import flush_denormals
+from .runtime import denormals_flushed
 from .sampling import SURFACE, Samples
 
 
@@ -235,8 +235,7 @@ class Trainer:
     def step(self, replay_only: bool = False) -> dict[str, float]:
         """One optimiser step on a batch of the newest scans and the buffer (or the buffer alone);
         returns the loss terms as floats (empty when there is nothing to train on)."""
-        flush_denormals()
-        with self.lock:
+        with self.lock, denormals_flushed():
             if len(self.replay) == 0:
                 return {}
             t0 = time.perf_counter()
