@@ -135,14 +135,11 @@ class TrainerConfig:
                               min_exclusive=True)
     decoder_weight_decay: float = _f(0.0, "L2 decay on decoder weights", min=0.0)
     hessian_grad_ratio: float = _f(0.02, "the Hessian term's gradient is scaled down, when needed, to at most "
-                                         "this fraction of the data terms' gradient norm (0: off); without "
-                                         "it the term's feedback through the decoder blew the field up; "
-                                         "0.1 and 0.5 cost accuracy on the street (README)", min=0.0)
-    max_grad_norm: float = _f(10.0, "clip the gradient's total norm to this before each step (0: off); "
-                                    "steady-state norms are 1-3, a Hessian-term blow-up reached 1e10", min=0.0)
+                                         "this fraction of the data terms' gradient norm (0: off)", min=0.0)
+    max_grad_norm: float = _f(10.0, "clip the gradient's total norm to this before each step (0: off)", min=0.0)
     final_steps: int = _f(0, "optimiser steps over the whole replay buffer after the last scan, the "
-                             "learning rate decayed by a cosine (settles the field's step noise): map runs "
-                             "them at the end, the node before its shutdown save", min=0)
+                             "learning rate decayed by a cosine (map: at the end; the node: before "
+                             "its shutdown save)", min=0)
     final_lr_factor: float = _f(0.05, "learning rate at the end of the final steps, as a fraction of "
                                       "learning_rate", min=0.0, max=1.0)
     device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])
@@ -152,8 +149,8 @@ class TrainerConfig:
 
 @dataclass
 class MesherConfig:
-    resolution: float = _f(0.1, "marching-cubes grid step (m); the trainer also allocates the leaves "
-                           "this far from each hit (the cells across a leaf face need the leaf beyond)",
+    resolution: float = _f(0.1, "marching-cubes grid step (m); leaves are also allocated this far from "
+                           "each hit",
                            min=0.0, min_exclusive=True)
     block_cells: int = _f(32, "cells per edge of a meshing block", min=2, max=512)
     chunk_points: int = _f(262144, "SDF points per query chunk (bounds memory)", min=1)
@@ -161,10 +158,8 @@ class MesherConfig:
     min_leaf_samples: int = _f(1, "a cell is meshed only when its 8 corners lie in leaves with at "
                                   "least this many training samples (0: any allocated leaf)", min=0)
     free_side_depth: float = _f(1.0, "a cell's triangles are kept only when one of its corners on the free "
-                                "side (u > 0) lies in a leaf that the last this-many metres of some ray "
-                                "crossed before its hit; deep behind surfaces, where only behind-surface "
-                                "samples reach, the field turns positive again (a ghost layer 30 cm under "
-                                "the street's sidewalks). 0: off", min=0.0)
+                                "side (u > 0) lies in a leaf that the last this-many metres (m) of some "
+                                "ray crossed before its hit (0: off)", min=0.0)
     local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
                              min_exclusive=True)
 
@@ -172,10 +167,9 @@ class MesherConfig:
 @dataclass
 class RefineConfig:
     enabled: bool = _f(True, "apply the test-time refinement")
-    iterations: int = _f(3, "refinement iterations (more over-smooths curved parts: see README)", min=0)
+    iterations: int = _f(3, "refinement iterations", min=0)
     step: float = _f(0.5, "eta in v <- v + eta*exp(-|Lv|)*(vbar - v)", min=0.0, max=1.0)
-    gate_scale: float = _f(20.0, "k in exp(-k|Lv|) (1/m): 1 leaves the gate ~1 at metric scale (plain "
-                           "smoothing, shrinks thin parts); 20 measured best on the street", min=0.0)
+    gate_scale: float = _f(20.0, "k in the gate exp(-k|Lv|) (1/m)", min=0.0)
     tolerance: float = _f(1e-6, "stop when the mean vertex move drops below this (m)", min=0.0)
     feature_preserving: bool = _f(False, "vertices on sharp edges move only along them; corners stay fixed")
     feature_angle: float = _f(45.0, "dihedral angle marking a sharp edge, and turn angle marking a corner (deg)", min=0.0, max=180.0)
@@ -188,8 +182,7 @@ class OdometryConfig:
     min_range: float = _f(0.0, "KISS-ICP min range (m)", min=0.0)
     voxel_size: float = _f(0.0, "KISS-ICP voxel size (m); 0 derives it from max_range", min=0.0)
     deskew: bool = _f(True, "motion-compensate with per-point times when the cloud has them")
-    threads: int = _f(1, "KISS-ICP registration threads (0: all cores); with training on the other "
-                      "core, two threads waited on each other: 32 -> 77 ms a scan", min=0)
+    threads: int = _f(1, "KISS-ICP registration threads (0: all cores)", min=0)
 
 
 @dataclass
@@ -197,22 +190,19 @@ class NodeConfig:
     input_topic: str = _f("points", "PointCloud2 input topic (remappable)")
     map_frame: str = _f("map", "frame of the mesh, odometry and path")
     sensor_frame: str = _f("lidar", "child frame of the odometry")
-    profile: str = _f("auto", "settings sized for the device: cpu (a few cores, the scan rate of a "
-                      "10 Hz LiDAR), paper (the paper's sizes, for a GPU), auto (paper with CUDA, "
-                      "else cpu); settings given explicitly override the profile's",
+    profile: str = _f("auto", "defaults sized for the device: cpu (a few cores), paper (the paper's "
+                      "sizes, for a GPU), auto (paper with CUDA, else cpu)",
                       choices=["auto", "cpu", "paper"])
     max_in_flight: int = _f(8, "scans the front end may hold; a scan arriving beyond that is dropped "
-                            "(counted); the node thins scans long before", min=1)
+                            "(counted)", min=1)
     min_share: float = _f(0.1, "smallest share of a scan's hits walked when the front end falls "
-                          "behind (thinning; as many rays are drawn for training)", min=0.0, max=1.0, min_exclusive=True)
-    shutdown_timeout: float = _f(15.0, "seconds from a stop signal to the saved map: the scans in "
-                                 "flight, the final steps, the save (one that alone takes longer "
-                                 "still finishes)", min=0.0)
-    mesh_period: float = _f(2.0, "seconds between mesh publications, at least: a meshing that takes "
-                            "s seconds is followed by the next 4 s later at the soonest (meshing "
-                            "takes at most a quarter of the time)", min=0.0, min_exclusive=True)
-    mesh_resolution: float = _f(0.0, "grid step (m) of the published mesh; 0: mesher.resolution (the "
-                                "saved mesh always has that)", min=0.0)
+                          "behind (thinning)", min=0.0, max=1.0, min_exclusive=True)
+    shutdown_timeout: float = _f(15.0, "seconds from a stop signal to the saved map (a save that alone "
+                                 "takes longer still finishes)", min=0.0)
+    mesh_period: float = _f(2.0, "seconds between mesh publications, at least (meshing takes at most "
+                            "a quarter of the time)", min=0.0, min_exclusive=True)
+    mesh_resolution: float = _f(0.0, "grid step (m) of the published mesh (0: mesher.resolution, the saved "
+                                "mesh's)", min=0.0)
     status_period: float = _f(5.0, "seconds between status log lines", min=0.0, min_exclusive=True)
     marker_max_triangles: int = _f(65536, "triangles per mesh marker chunk", min=1)
     output_dir: str = _f("out", "where save_mesh / save_map / shutdown write files")

@@ -15,7 +15,7 @@ The biharmonic operator lap^2 u = sum_ij d^4 u / dx_i^2 dx_j^2 is computed two w
   Laplacian of lap u in space with metric step h: sum_i (L(x+h e_i) - 2 L(x) + L(x-h e_i)) / h^2.
 * ``autograd`` (reference): autograd applied twice more to lap u, for tests and cost comparison.
 
-What the term can see (measured, see the README): features interpolated trilinearly are harmonic
+What the term can see (measured: docs/experiment_log.md): features interpolated trilinearly are harmonic
 inside every cell (linear in each coordinate, so d^2 f / dx_i^2 = 0), and the autograd Laplacian of
 u = g(f(x)) is sum_i (df/dx_i)^T g''(f) (df/dx_i), g'' the decoder's Hessian. It reads the decoder's curvature, not the corner-to-corner
 feature variation that makes the zero set bumpy (that roughness sits in gradient jumps on cell
