@@ -53,7 +53,7 @@ import numpy as np
 import trimesh
 from hessianforge_ros import metrics
 from hessianforge_ros.datasets.kitti import KittiSequence
-from hessianforge_ros.datasets.lidar import pose_at
+from hessianforge_ros.trajectory import pose_at
 from hessianforge_ros.render import render_mesh_png
 demo, out = sys.argv[1:]
 seq = KittiSequence(demo)

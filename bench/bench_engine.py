@@ -38,12 +38,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "test")]
+sys.path[:0] = [str(ROOT)]
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import scenes  # noqa: E402  (analytic test scene: exact ray casting)
+from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import config_from_flat  # noqa: E402
 from hessianforge_ros.device import pick_device  # noqa: E402

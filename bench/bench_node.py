@@ -34,8 +34,8 @@ if str(REPO) not in sys.path:
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import (PROFILES, ConfigError, MapperConfig, config_from_flat,  # noqa: E402
                                      load_config, to_flat)
-from hessianforge_ros.datasets.lidar import LidarConfig, scan  # noqa: E402
-from hessianforge_ros.datasets.scene import StreetConfig, make_street  # noqa: E402
+from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
+from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
 from hessianforge_ros.front_end import FrontEnd  # noqa: E402
 from hessianforge_ros.mapper import Mapper  # noqa: E402
 from hessianforge_ros.runtime import keep_freed_memory  # noqa: E402

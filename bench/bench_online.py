@@ -45,7 +45,7 @@ if str(REPO) not in sys.path:
 from hessianforge_ros import atomic, metrics  # noqa: E402
 from hessianforge_ros.config import PROFILES, MapperConfig, config_from_flat, load_config, to_flat  # noqa: E402
 from hessianforge_ros.datasets.kitti import KittiSequence  # noqa: E402
-from hessianforge_ros.datasets.lidar import pose_at  # noqa: E402
+from hessianforge_ros.trajectory import pose_at  # noqa: E402
 
 LIB = REPO / "install" / "hessianforge_ros" / "lib" / "hessianforge_ros"
 STATUS = re.compile(r"status: scans (\d+) received, (\d+) ingested \((\d+) thinned\), (\d+) dropped, "

@@ -52,6 +52,7 @@ from scipy.spatial import cKDTree
 
 from hessianforge_ros import atomic, metrics
 from hessianforge_ros.config import load_config, parse_assignments
+from hessianforge_ros.voxels import CellKeys
 
 ROWS = {
     "plain": "plain MLP",
@@ -160,19 +161,7 @@ def simulate(sim_dir: Path, args) -> bool:
 # ---------------------------------------------------------------------------------------------
 # Ray-based TSDF fusion
 
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
-_MASK = (1 << _BITS) - 1
-
-
-def _pack(keys: np.ndarray) -> np.ndarray:
-    k = keys.astype(np.int64) + _OFFSET
-    return (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
-
-
-def _unpack(codes: np.ndarray) -> np.ndarray:
-    return np.stack([(codes >> (2 * _BITS)) & _MASK, (codes >> _BITS) & _MASK, codes & _MASK],
-                    axis=1) - _OFFSET
+KEYS = CellKeys.world()  # the TSDF's voxel keys (at 5 cm voxels: +-26 km)
 
 
 def _reduce(codes: np.ndarray, sdf_w: np.ndarray, w: np.ndarray):
@@ -188,7 +177,7 @@ class RayTSDF:
     voxels whose centres c lie within ``truncation`` of the hit along the ray receive the
     projective signed distance sdf = r - d.(c - o) (positive in front of the surface), clipped to
     +-truncation, with weight 1. Each voxel keeps the sums of weight * sdf and of weight; its TSDF
-    is their ratio. Voxels are addressed by packed 21-bit integer indices (a sparse hash held as
+    is their ratio. Voxels are addressed by packed integer keys (``voxels.CellKeys``; a sparse hash held as
     sorted arrays), merged with the running map after every few scans.
     """
 
@@ -218,7 +207,7 @@ class RayTSDF:
             sdf = r[:, None] - np.einsum("rsk,rk->rs", centres - origin, d)
             valid = (sdf >= -self.truncation) & (t > 0)
             sdf = np.clip(sdf[valid], -self.truncation, self.truncation)
-            codes = _pack(keys[valid])
+            codes = KEYS.pack(keys[valid])
             # one vote per (ray, voxel): samples half a voxel apart may land twice in one voxel
             ray = np.broadcast_to(np.arange(len(r))[:, None], valid.shape)[valid]
             pair = np.unique(np.stack([codes, ray], axis=1), axis=0, return_index=True)[1]
@@ -247,13 +236,13 @@ class RayTSDF:
         observed = self.weight >= min_weight
         codes = self.codes[observed]
         tsdf = (self.sdf_w[observed] / self.weight[observed]).astype(np.float32)
-        keys = _unpack(codes)
+        keys = KEYS.unpack(codes)
         blocks = np.unique(np.floor_divide(keys, block), axis=0)
         grid = np.stack(np.meshgrid(*[np.arange(block + 1)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
         vertices, faces, count = [], [], 0
         for b in blocks:
             base = b * block
-            gcodes = _pack(grid + base)
+            gcodes = KEYS.pack(grid + base)
             pos = np.searchsorted(codes, gcodes)
             pos = np.minimum(pos, len(codes) - 1)
             hit = codes[pos] == gcodes
@@ -465,7 +454,7 @@ def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.
     of its nearest one: ``(K, 3)`` float32 (about one per ``spacing``^2, m) and ``(K,)`` int8
     indices into SURFACES. The ground splits at half the curb height: road below, sidewalks (with
     the curbs' upper half) above."""
-    from hessianforge_ros.datasets.scene import StreetConfig, street_parts
+    from hessianforge_ros.simulation.street import StreetConfig, street_parts
     street = StreetConfig(**json.loads((sim_dir / "scene.json").read_text())["street"])
     points, kinds = [], []
     for name, part in street_parts(street).items():

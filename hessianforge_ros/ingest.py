@@ -34,7 +34,8 @@ import numpy as np
 
 from .config import MapperConfig
 from .normals import ScanNormals
-from .raycast import CellKeys, column_bounds, first_per_cube, moved_keys, ray_cells
+from .raycast import first_per_cube, moved_keys, ray_cells
+from .voxels import CellKeys, column_bounds
 from .sampling import Samples, pick_rays, sample_rays, valid_rays
 
 @dataclass

@@ -25,7 +25,7 @@ from skimage.measure import marching_cubes
 from .config import MesherConfig
 from .field import NeuralSDF
 from .morton import sorted_unique
-from .raycast import CellKeys
+from .voxels import CellKeys
 
 OUTSIDE_VALUE = 1.0  # SDF stand-in (m) at unobserved grid points; their cells are dropped anyway
 _CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]

@@ -33,6 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .raycast import first_per_cube
+from .voxels import CellKeys, cells
 
 LINE_RATIO = 0.05  # middle / largest eigenvalue below this: the neighbourhood is a line
 RESOLVED_RATIO = 9.0  # middle / smallest eigenvalue below this: the normal is not resolved (a noisy
@@ -165,7 +166,7 @@ class HitMap:
     Args: voxel edge (m); radius (m).
     """
 
-    _BITS = 21  # per axis: keys are unique over +-2**20 voxels
+    _layout = CellKeys.world()
     _COLUMNS = (("points", (3,), np.float64, 0.0), ("normals", (3,), np.float32, 0.0),
                 ("normal_valid", (), bool, False), ("normal_range", (), np.float32, np.inf),
                 ("_key_of_row", (), np.int64, 0))
@@ -192,11 +193,11 @@ class HitMap:
 
     def key(self, points: np.ndarray) -> np.ndarray:
         """(N,3) m -> (N,) int64 voxel keys."""
-        cell = np.floor(points / self.voxel).astype(np.int64) + (1 << (self._BITS - 1))
-        if cell.size and (cell.min() < 0 or cell.max() >= (1 << self._BITS)):
-            raise ValueError(f"hits beyond +-{(1 << (self._BITS - 1)) * self.voxel:.0f} m of the "
+        ijk = cells(points, self.voxel)
+        if not self._layout.contains(ijk).all():
+            raise ValueError(f"hits beyond +-{-self._layout.low[0] * self.voxel:.0f} m of the "
                              "world origin do not fit the hit map's voxel keys")
-        return (cell[:, 0] << (2 * self._BITS)) | (cell[:, 1] << self._BITS) | cell[:, 2]
+        return self._layout.pack(ijk)
 
     def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(K,) voxel keys -> (rows (K,) of the table, meaningful where found, found (K,) bool)."""

@@ -14,59 +14,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from . import morton
+from .voxels import CellKeys, column_bounds
 
 FAR = 1e30  # metres to a face the ray never crosses
-
-
-def column_bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-column minimum and maximum (3,) of ``a`` (N,3), N > 0. One column at a time: numpy's
-    ``min(axis=0)`` of an (N,3) array walks it row by row, 100x slower (1.5M rows: 29 ms)."""
-    return (np.array([a[:, i].min() for i in range(a.shape[1])]),
-            np.array([a[:, i].max() for i in range(a.shape[1])]))
-
-
-class CellKeys:
-    """Integer cell coordinates inside a box <-> int64 keys ordered like the cells (x, then y,
-    then z), with as many bits per axis as the box needs (a 100 m box of 5 cm cubes: 11)."""
-
-    def __init__(self, low: np.ndarray, high: np.ndarray):
-        """Args: low, high (3,) int64: the box's lowest and highest cells."""
-        self.low = np.asarray(low, dtype=np.int64)
-        self.bits = [max(1, int(span).bit_length()) for span in np.asarray(high) - self.low]
-        if sum(self.bits) > 62:
-            raise ValueError(f"a box of {np.asarray(high) - self.low + 1} cells does not fit int64 keys")
-
-    @classmethod
-    def around(cls, ijk: np.ndarray) -> "CellKeys":
-        """The box of cells (N,3) int64 (N > 0)."""
-        lo, hi = column_bounds(ijk)
-        return cls(lo, hi)
-
-    @property
-    def total_bits(self) -> int:
-        return sum(self.bits)
-
-    @property
-    def shifts(self) -> tuple[int, int, int]:
-        """Bit offset of each axis in a key: one cell along axis a adds 2^shifts[a]."""
-        return self.bits[1] + self.bits[2], self.bits[2], 0
-
-    def pack(self, ijk: np.ndarray) -> np.ndarray:
-        """(..., 3) int64 cells inside the box -> (...) int64 keys."""
-        s = self.shifts
-        return (((ijk[..., 0] - self.low[0]) << s[0]) | ((ijk[..., 1] - self.low[1]) << s[1])
-                | (ijk[..., 2] - self.low[2]))
-
-    def unpack(self, keys: np.ndarray) -> np.ndarray:
-        """(K,) keys -> (K,3) int64 cells."""
-        y_mask, z_mask = (1 << self.bits[1]) - 1, (1 << self.bits[2]) - 1
-        return np.stack([keys >> (self.bits[1] + self.bits[2]), (keys >> self.bits[2]) & y_mask,
-                         keys & z_mask], axis=-1) + self.low
-
-    def morton(self, keys: np.ndarray) -> np.ndarray:
-        """Sorted distinct Morton codes (K',) of the cells of ``keys`` (any order, repeats)."""
-        return np.sort(morton.encode_array(self.unpack(morton.sorted_unique(keys))))
 
 
 RECENT = 1 << 18  # keys the kernels remember (2 MB), to skip the repeats of neighbouring rays: the sorts

@@ -1,5 +1,4 @@
 """Biharmonic operator (hybrid vs autograd vs analytic), BCE/Eikonal, decoder structure."""
-import math
 
 import pytest
 import torch

@@ -13,7 +13,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 import torch
 
-import scenes
+from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros.field import NeuralSDF
 from hessianforge_ros.mesher import Mesher

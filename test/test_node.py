@@ -155,8 +155,8 @@ def _street():
     Poles, trees and parked cars every few metres give KISS-ICP something to hold on to along
     the road (walls and ground alone leave the motion along the street unobservable).
     """
-    from hessianforge_ros.datasets.lidar import LidarConfig
-    from hessianforge_ros.datasets.scene import StreetConfig, make_street
+    from hessianforge_ros.simulation.lidar import LidarConfig
+    from hessianforge_ros.simulation.street import StreetConfig, make_street
     from hessianforge_ros.tools.simulate import Trajectory
 
     trajectory = Trajectory(start_x=10.0, speed=4.0, ramp=0.0)
@@ -171,7 +171,7 @@ def _scans(mesh, trajectory, lidar):
     """Distorted sweeps in the sensor frame: [(scan, T_world_sensor at its start)]."""
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    from hessianforge_ros.datasets.lidar import scan
+    from hessianforge_ros.simulation.lidar import scan
 
     intersector, rng = RayMeshIntersector(mesh), np.random.default_rng(7)
     out = []

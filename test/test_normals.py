@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-import scenes
+from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import SamplingConfig
 from hessianforge_ros.normals import HitMap, ScanNormals, _eigen, incidence_cosines, pca_normals
 from hessianforge_ros.sampling import sample_scan

@@ -7,8 +7,9 @@ import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from hessianforge_ros.datasets.kitti import KittiSequence
-from hessianforge_ros.datasets.lidar import LidarConfig, beam_directions, scan, sweep_poses
-from hessianforge_ros.datasets.scene import StreetConfig, make_street, street_parts
+from hessianforge_ros.simulation.lidar import LidarConfig, beam_directions, scan
+from hessianforge_ros.trajectory import sweep_poses
+from hessianforge_ros.simulation.street import StreetConfig, make_street, street_parts
 from hessianforge_ros.tools import simulate
 
 SMALL = LidarConfig(beams=16, columns=256)

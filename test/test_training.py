@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-import scenes
+from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros import trainer as trainer_module
 from hessianforge_ros.mapper import Mapper

@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
-import scenes
+from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros.workers import (BACKGROUND_NICENESS, Failure, FrontEndProcess, MeshWorker,
-                                      Pacer, PoseResult, Throttle, TrainingWorker, UpdateResult)
+                                      Pacer, Throttle, TrainingWorker, UpdateResult)
 
 
 def test_throttle_admits_one_message_per_kind_and_period():

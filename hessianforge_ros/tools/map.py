@@ -30,7 +30,7 @@ from tqdm import tqdm
 from .. import atomic
 from ..config import ConfigError, describe, load_config, parse_assignments, to_flat
 from ..datasets.kitti import KittiSequence, scan_folder
-from ..datasets.lidar import pose_at
+from ..trajectory import pose_at
 
 
 @dataclass

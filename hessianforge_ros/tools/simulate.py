@@ -31,8 +31,8 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 from hessianforge_ros.atomic import export_mesh, write_text
 from hessianforge_ros.config import parse_assignments
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
-from hessianforge_ros.datasets.lidar import LidarConfig, scan
-from hessianforge_ros.datasets.scene import StreetConfig, make_street
+from hessianforge_ros.simulation.lidar import LidarConfig, scan
+from hessianforge_ros.simulation.street import StreetConfig, make_street
 
 
 @dataclass
@@ -129,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--min-range", type=float, default=sensor.min_range, help="minimum range (m)")
     parser.add_argument("--max-range", type=float, default=sensor.max_range, help="maximum range (m)")
     parser.add_argument("--street", action="append", default=[], metavar="KEY=VALUE",
-                        help="a street layout setting of datasets.scene.StreetConfig, e.g. road_width=8 or "
+                        help="a street layout setting of simulation.street.StreetConfig, e.g. road_width=8 or "
                              "'building_height=[10, 30]' (a range lo, hi), YAML value syntax; repeatable")
     parser.add_argument("--distortion", action="store_true",
                         help="move the sensor during each sweep (points in the sensor frame at their capture time)")

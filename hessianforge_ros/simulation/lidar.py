@@ -18,7 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+
+
+from ..trajectory import sweep_poses
 
 
 @dataclass
@@ -77,19 +79,6 @@ def column_times(cfg: LidarConfig) -> np.ndarray:
     return np.arange(cfg.columns) / (cfg.columns * cfg.rate)
 
 
-def sweep_poses(pose_start: np.ndarray, pose_end: np.ndarray, fractions: np.ndarray) -> np.ndarray:
-    """Poses between two (4, 4) poses at ``fractions`` (K,) of the way (0 -> start, 1 -> end), (K, 4, 4).
-
-    Translation is interpolated linearly and rotation by slerp.
-    """
-    fractions = np.asarray(fractions, dtype=np.float64)
-    rotations = Rotation.from_matrix(np.stack([pose_start[:3, :3], pose_end[:3, :3]]))
-    poses = np.tile(np.eye(4), (len(fractions), 1, 1))
-    poses[:, :3, :3] = Slerp([0.0, 1.0], rotations)(fractions).as_matrix()
-    poses[:, :3, 3] = (1.0 - fractions)[:, None] * pose_start[:3, 3] + fractions[:, None] * pose_end[:3, 3]
-    return poses
-
-
 def scan(mesh_intersector, pose_start: np.ndarray, lidar_cfg: LidarConfig, rng: np.random.Generator,
          pose_end: np.ndarray | None = None) -> Scan:
     """Simulate one sweep from T_world_sensor ``pose_start`` (4, 4); see the module notes for frames and times.
@@ -131,14 +120,3 @@ def scan(mesh_intersector, pose_start: np.ndarray, lidar_cfg: LidarConfig, rng: 
         ring=ring.astype(np.uint16),
         column=column.astype(np.uint16),
     )
-
-
-def pose_at(stamps: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray:
-    """The (4, 4) pose at time ``t`` (s) of a trajectory (M,) stamps, (M, 4, 4) poses, interpolated
-    between its neighbours (clamped to the ends)."""
-    stamps = np.asarray(stamps, dtype=np.float64)
-    k = int(np.clip(np.searchsorted(stamps, t) - 1, 0, max(len(stamps) - 2, 0)))
-    if len(stamps) < 2:
-        return np.asarray(poses[0], dtype=np.float64)
-    frac = float(np.clip((t - stamps[k]) / (stamps[k + 1] - stamps[k]), 0.0, 1.0))
-    return sweep_poses(poses[k], poses[k + 1], np.array([frac]))[0]
