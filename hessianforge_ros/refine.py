@@ -115,17 +115,26 @@ def _face_geometry(vertices: torch.Tensor, faces: torch.Tensor
     return torch.linalg.cross(b, c), squared
 
 
-def _edge_weights(normals: torch.Tensor, squared: torch.Tensor, topo: _Topology) -> torch.Tensor:
+def _edge_weights(normals: torch.Tensor, squared: torch.Tensor, topo: _Topology,
+                  drop_slivers: bool = False) -> torch.Tensor:
     """``(E,)`` cotangent weights w_ij = (cot a_ij + cot b_ij) / 2 (dimensionless).
 
     Args:
         normals, squared: ``(F, 3)`` from :func:`_face_geometry`.
+        drop_slivers: degenerate triangles (see the module notes) give no weight instead of
+            clamped cotangents, and the rest are not clamped (a measure of the mesh as it is,
+            rather than a smoother that must stay stable).
     """
     # law of cosines: the dot product of the two sides meeting at corner k is
     # (sum of the squared sides - 2 * squared side k) / 2
     dot = 0.5 * squared.sum(dim=1, keepdim=True) - squared                 # (F, 3)
     floor = torch.clamp(_AREA_EPS * squared.amax(dim=1), min=torch.finfo(normals.dtype).tiny)
-    cot = (dot / torch.maximum(normals.norm(dim=1), floor)[:, None]).clamp(-_COT_MAX, _COT_MAX)
+    double_area = normals.norm(dim=1)
+    if drop_slivers:
+        usable = double_area > floor
+        cot = torch.where(usable[:, None], dot / torch.where(usable, double_area, 1.0)[:, None], 0.0)
+    else:
+        cot = (dot / torch.maximum(double_area, floor)[:, None]).clamp(-_COT_MAX, _COT_MAX)
     weights = torch.zeros(len(topo.edges) + 1, dtype=normals.dtype, device=normals.device)
     return weights.index_add_(0, topo.half_edge, 0.5 * cot.reshape(-1))[:-1]
 
@@ -173,6 +182,25 @@ def cotangent_laplacian(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Te
     indices = torch.stack([torch.cat([i, j, every]), torch.cat([j, i, every])])
     return torch.sparse_coo_tensor(indices, torch.cat([weights, weights, diagonal]), (n, n),
                                    check_invariants=False).coalesce()
+
+
+def laplacian_vectors(vertices: np.ndarray, faces: np.ndarray, drop_slivers: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(L v)_i = sum_j w_ij (v_j - v_i) of every vertex, with the cotangent Laplacian L.
+
+    Args: vertices (V,3) m; faces (F,3) int; drop_slivers as for the weights (the metrics' rule).
+    Returns: L v (V,3) m, float64; rim (V,) bool: the vertex is on an edge not shared by exactly
+    two faces; area (V,) m^2: a third of the incident faces' areas.
+    """
+    v, f = _as_tensors(np.asarray(vertices, dtype=np.float64), faces, torch.device("cpu"))
+    topo = _topology(f, len(v))
+    normals, squared = _face_geometry(v, f)
+    lv = _apply_laplacian(v, topo.edges, _edge_weights(normals, squared, topo, drop_slivers)[:, None])[:, 0]
+    rim = torch.zeros(len(v), dtype=torch.bool)
+    rim[topo.edges[topo.rim].reshape(-1)] = True
+    area = torch.zeros(len(v), dtype=v.dtype).index_add_(
+        0, f.reshape(-1), (normals.norm(dim=1) / 6.0).repeat_interleave(3))
+    return lv.numpy(), rim.numpy(), area.numpy()
 
 
 def mean_laplacian_norm(vertices, faces) -> float:

@@ -11,6 +11,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from ..refine import laplacian_vectors
 from .reference import Reference, sample_mesh
 from .region import voxel_down_sample
 
@@ -28,36 +29,11 @@ def vertex_mean_curvature(mesh: trimesh.Trimesh) -> np.ndarray:
         ``(V,)`` float64 |H|; NaN at vertices on a boundary or non-manifold edge (where the
         formula measures the rim, not the surface), and at vertices without area.
     """
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    n = len(vertices)
-    corners = vertices[faces]  # (F, 3, 3)
-    double_area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
-                                          corners[:, 2] - corners[:, 0]), axis=1)
-    longest = np.max(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2), axis=1)
-    usable = double_area > 1e-12 * longest**2  # slivers get no weight instead of huge cotangents
-
-    laplace = np.zeros((n, 3))
-    for c in range(3):
-        a, b = (c + 1) % 3, (c + 2) % 3
-        u = corners[:, a] - corners[:, c]
-        v = corners[:, b] - corners[:, c]
-        cot = np.where(usable, np.einsum("ij,ij->i", u, v) / np.where(usable, double_area, 1.0),
-                       0.0)
-        edge = cot[:, None] * (corners[:, b] - corners[:, a])  # w * (x_b - x_a)
-        for d in range(3):
-            laplace[:, d] += np.bincount(faces[:, a], weights=edge[:, d], minlength=n)
-            laplace[:, d] -= np.bincount(faces[:, b], weights=edge[:, d], minlength=n)
-    area = np.bincount(faces.ravel(), weights=np.repeat(double_area / 6.0, 3), minlength=n)
-
-    edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-    unique_edges, uses = np.unique(edges, axis=0, return_counts=True)
-    rim = np.zeros(n, dtype=bool)
-    rim[unique_edges[uses != 2].ravel()] = True
-
-    curvature = np.full(n, np.nan)
+    laplace, rim, area = laplacian_vectors(mesh.vertices, mesh.faces, drop_slivers=True)
+    curvature = np.full(len(area), np.nan)
     ok = ~rim & (area > 0)
-    curvature[ok] = np.linalg.norm(laplace[ok], axis=1) / (4.0 * area[ok])
+    # the Laplacian's weights are (cot a + cot b) / 2: |H| = ||2 L v|| / (4 A)
+    curvature[ok] = np.linalg.norm(laplace[ok], axis=1) / (2.0 * area[ok])
     return curvature
 
 
