@@ -1,14 +1,14 @@
 """The quality benchmark's own parts: the ray-based TSDF baseline and the target verdicts."""
-import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-_SPEC = importlib.util.spec_from_file_location(
-    "bench_quality", Path(__file__).resolve().parents[1] / "bench" / "bench_quality.py")
-bench_quality = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(bench_quality)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from quality.baselines import RayTSDF  # noqa: E402
+from quality.report import comparisons  # noqa: E402
+from quality.rows import ORDER  # noqa: E402
 
 
 def _rays(origin, hits, noise, seed=0):
@@ -21,7 +21,7 @@ def _rays(origin, hits, noise, seed=0):
 def test_tsdf_fuses_a_plane_seen_from_above_at_its_height():
     """A sensor 1.73 m above the ground, rays on a 6 m square: the fused surface lies on z = 0 to
     well under the 2 cm noise (averaged over scans), with its sign convention right."""
-    tsdf = bench_quality.RayTSDF(voxel=0.05, truncation=0.15, min_range=0.5, max_range=20.0)
+    tsdf = RayTSDF(voxel=0.05, truncation=0.15, min_range=0.5, max_range=20.0)
     rng = np.random.default_rng(1)
     for k in range(6):
         origin = np.array([0.3 * k, 0.0, 1.73])
@@ -35,7 +35,7 @@ def test_tsdf_fuses_a_plane_seen_from_above_at_its_height():
 
 
 def test_tsdf_of_a_sphere_seen_from_inside_has_its_radius():
-    tsdf = bench_quality.RayTSDF(voxel=0.05, truncation=0.15, min_range=0.5, max_range=20.0)
+    tsdf = RayTSDF(voxel=0.05, truncation=0.15, min_range=0.5, max_range=20.0)
     rng = np.random.default_rng(2)
     dirs = rng.normal(size=(60_000, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -53,7 +53,7 @@ def test_every_target_gets_a_verdict_the_unmet_ones_included():
             "refine": _row(0.027, 93.0, smooth=0.2), "tsdf": _row(0.03, 92.0, smooth=4.0),
             "poisson": _row(0.02, 94.0, smooth=0.8)}
     verdicts = [(c["what"].split(":")[0], c["met"], c["verdict"])
-                for c in bench_quality.comparisons(rows)]
+                for c in comparisons(rows)]
     assert verdicts == [
         ("V-cycle decoder vs plain MLP", True, "improved"),
         ("+ Hessian loss vs V-cycle decoder", False, "did NOT improve"),
@@ -63,14 +63,14 @@ def test_every_target_gets_a_verdict_the_unmet_ones_included():
         ("full method vs the smoothest baseline (screened Poisson (Open3D))", True, "smoother: met"),
     ]
     rows["refine"] = _row(0.027, 96.5, smooth=0.9)
-    by_what = {c["what"].split(":")[0]: c["met"] for c in bench_quality.comparisons(rows)}
+    by_what = {c["what"].split(":")[0]: c["met"] for c in comparisons(rows)}
     assert by_what["full method vs the best baseline (screened Poisson (Open3D))"]  # 96.5 >= 94 + 2
     assert not by_what["full method vs the smoothest baseline (screened Poisson (Open3D))"]
 
 
 @pytest.mark.parametrize("missing", ["tsdf", "refine"])
 def test_targets_need_the_rows_they_compare(missing):
-    rows = {n: _row(0.03, 90.0) for n in bench_quality.ORDER if n != missing}
-    whats = [c["what"] for c in bench_quality.comparisons(rows)]
+    rows = {n: _row(0.03, 90.0) for n in ORDER if n != missing}
+    whats = [c["what"] for c in comparisons(rows)]
     assert not any("TSDF" in w for w in whats)
     assert any("best baseline" in w for w in whats) == (missing != "refine")

@@ -1,0 +1,1 @@
+"""The reconstruction-quality benchmark's parts (``bench/bench_quality.py`` runs them)."""

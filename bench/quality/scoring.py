@@ -1,0 +1,131 @@
+"""Scoring the rows: the common region, the metrics of every mesh in worker processes, and the
+metrics per kind of surface of the street.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import math
+import multiprocessing
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from hessianforge_ros import metrics
+
+
+def crop_mesh(mesh: trimesh.Trimesh, region) -> trimesh.Trimesh:
+    """The faces of ``mesh`` with a vertex inside ``region`` (the metrics crop the points exactly)."""
+    inside = region.contains(np.asarray(mesh.vertices))
+    keep = inside[np.asarray(mesh.faces)].any(axis=1)
+    out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[keep], process=False)
+    out.remove_unreferenced_vertices()
+    return out
+
+
+def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
+                   batch: int = 2_000_000) -> np.ndarray:
+    """Points sampled uniformly by area on the GT, kept inside ``region``.
+
+    The density is 1.5 points per ``spacing``^2 (the metrics' down-sampling voxel), over the whole
+    GT; sampling runs in batches so that only the points inside the region are held.
+    """
+    total = int(math.ceil(1.5 * gt.area / spacing**2))
+    kept, done, k = [], 0, 0
+    while done < total:
+        n = min(batch, total - done)
+        pts = metrics.sample_mesh(gt, n, seed=seed + 1000 * k)
+        kept.append(pts[region.contains(pts)])
+        done += n
+        k += 1
+    return np.vstack(kept)
+
+
+def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,
+                 eval_samples: int, surfaces: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Score a row's ``mesh`` inside the common ``region`` (run in a worker process).
+
+    Args: gt the ground-truth mesh (for the flat-ground mask); gt_points (G,3) its samples inside
+    the region; ecfg the metrics' settings; eval_samples the least number of points sampled on the
+    cropped prediction; surfaces, from :func:`surface_points`, to score each kind of surface too.
+    Returns the row's metrics (accuracy ... F, smoothness over the flat ground truth, counts, and
+    ``by_surface``: {kind: {gt_share, accuracy_cm, completeness_cm, precision, recall}}), or
+    ``{"reason": ...}`` when the evaluation fails.
+    """
+    cropped = crop_mesh(mesh, region)
+    n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
+    mcfg = dataclasses.replace(ecfg, samples=n_samples)
+    try:
+        pred_points, gt_kept = metrics.prepare_points(cropped, gt_points, mcfg, region)
+        d_pred, d_gt = metrics.nearest_distances(pred_points, gt_kept)
+        result = metrics.metrics_from_distances(d_pred, d_gt, mcfg).to_dict()
+    except ValueError as exc:
+        return {"reason": str(exc)}
+    if surfaces is not None:
+        result["by_surface"] = by_surface(pred_points, gt_kept, d_pred, d_gt, surfaces, mcfg)
+    verts = np.asarray(mesh.vertices)
+    flat = metrics.flat_region_mask(verts, gt) & region.contains(verts)
+    result.update(eval_samples=n_samples, smoothness=metrics.mean_abs_curvature(mesh, flat),
+                  flat_vertices=int(flat.sum()))
+    return result
+
+
+SURFACES = ["road", "sidewalks", "buildings", "cars", "trees", "poles"]
+
+
+def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Points spread over each kind of the simulated street's surface, to give any point the kind
+    of its nearest one: ``(K, 3)`` float32 (about one per ``spacing``^2, m) and ``(K,)`` int8
+    indices into SURFACES. The ground splits at half the curb height: road below, sidewalks (with
+    the curbs' upper half) above."""
+    from hessianforge_ros.simulation.street import StreetConfig, street_parts
+    street = StreetConfig(**json.loads((sim_dir / "scene.json").read_text())["street"])
+    points, kinds = [], []
+    for name, part in street_parts(street).items():
+        p = metrics.sample_mesh(part, max(1, int(math.ceil(part.area / spacing**2))), seed=2)
+        if name == "ground":
+            k = np.where(p[:, 2] > street.curb_height / 2, SURFACES.index("sidewalks"), SURFACES.index("road"))
+        else:
+            k = np.full(len(p), SURFACES.index(name))
+        points.append(p.astype(np.float32))
+        kinds.append(k.astype(np.int8))
+    return np.concatenate(points), np.concatenate(kinds)
+
+
+def by_surface(pred_points: np.ndarray, gt_points: np.ndarray, d_pred: np.ndarray, d_gt: np.ndarray,
+               surfaces: tuple[np.ndarray, np.ndarray], ecfg) -> dict[str, dict]:
+    """The metrics of each kind of surface: prediction points (P,3) and their distances (P,) count
+    for the kind of surface nearest to them, GT points (G,3) and theirs (G,) for their own.
+    gt_share is the kind's share of the GT points."""
+    points, kinds = surfaces
+    tree = cKDTree(points)
+    k_pred, k_gt = (kinds[tree.query(p, k=1, workers=-1)[1]] for p in (pred_points, gt_points))
+    out = {}
+    for i, name in enumerate(SURFACES):
+        on_pred, on_gt = k_pred == i, k_gt == i
+        if on_pred.any() and on_gt.any():
+            m = metrics.metrics_from_distances(d_pred[on_pred], d_gt[on_gt], ecfg)
+            out[name] = {"gt_share": float(on_gt.mean()), "accuracy_cm": m.accuracy_cm,
+                         "completeness_cm": m.completeness_cm, "precision": m.precision,
+                         "recall": m.recall}
+    return out
+
+
+def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, gt_points: np.ndarray,
+                  region, ecfg, args, surfaces=None) -> dict[str, dict]:
+    """:func:`evaluate_row` for each of the rows' ``meshes``, ``args.jobs`` at a time in worker
+    processes (a 4M-face mesh pickles in well under a second; reading its PLY again takes
+    seconds); results in the order of ``meshes``."""
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
+        futures = {name: pool.submit(evaluate_row, mesh, gt, gt_points, region, ecfg, args.eval_samples,
+                                     surfaces)
+                   for name, mesh in meshes.items()}
+        results = {}
+        for name, future in futures.items():
+            results[name] = future.result()
+            print(f"row {name}: evaluated", flush=True)
+    return results
