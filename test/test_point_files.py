@@ -4,7 +4,7 @@ import pytest
 
 from hessianforge_ros.datasets.kitti import Frame, KittiFormatError, KittiSequence, write_kitti_sequence
 from hessianforge_ros.datasets.point_files import PointFileError, lzf_decompress, read_point_file
-from hessianforge_ros.tools.map import kitti_scans
+from hessianforge_ros.datasets.scans import kitti_scans
 
 # An Ouster-like point: float32 x y z intensity, uint32 t (ns from the scan start), one padding
 # byte, uint16 ring, and a three-float field (COUNT 3) that is not read.
