@@ -92,7 +92,7 @@ def build_fields(kinds, n_scans, max_range, train_steps, device) -> dict:
         mapper = Mapper(cfg, use_odometry=False)
         for origin, noisy, _ in scans:
             mapper.integrate(noisy, origin, steps=train_steps)
-        fields["neural"] = mapper.trainer.snapshot()
+        fields["neural"] = mapper.snapshot()
         info["train_s"] = time.perf_counter() - start
         info["train_steps"] = mapper.stats.steps
     if "analytic" in kinds:

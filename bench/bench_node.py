@@ -102,12 +102,7 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
         row.update({key: update.seconds[key] for key in ("select", "leaves", "normals", "samples", *APPLY_STAGES)})
         row["rays"] = update.rays
         for _ in range(steps):
-            mapper.trainer.profile = {}
-            t = time.perf_counter()
-            mapper.step()
-            mapper.trainer.profile["total"] = time.perf_counter() - t
-            step_profiles.append(mapper.trainer.profile)
-        mapper.trainer.profile = None
+            step_profiles.append(mapper.profiled_step())
         rows.append(row)
         print(f"{k:>4} {len(points):>8} " + " ".join(f"{1e3 * row.get(s, float('nan')):>9.1f}"
                                                      for s in (*FRONT_STAGES, *APPLY_STAGES)), flush=True)

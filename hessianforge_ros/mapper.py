@@ -115,6 +115,18 @@ class Mapper:
         """One optimiser step (empty when there is nothing to train on)."""
         return self.trainer.step()
 
+    def profiled_step(self) -> dict[str, float]:
+        """One optimiser step, timed: seconds per part of it (``Trainer`` marks them) and in all."""
+        self.trainer.profile = {}
+        started = time.perf_counter()
+        try:
+            self.trainer.step()
+            profile = self.trainer.profile
+            profile["total"] = time.perf_counter() - started
+            return profile
+        finally:
+            self.trainer.profile = None
+
     def consolidate(self, steps: int | None = None, progress=None,
                     deadline: float | None = None) -> dict[str, float]:
         """Final steps over the whole map at a decaying learning rate (``Trainer.consolidate``)."""
@@ -167,7 +179,7 @@ class Mapper:
         ``resolution`` (m), when set, is that of a separate display mesh (a grid twice as coarse
         costs an eighth of the field queries), not of the saved one."""
         center = self.poses[-1][1][:3, 3] if self.poses else np.zeros(3)
-        snapshot = self.trainer.snapshot()
+        snapshot = self.snapshot()
         with self._mesh_lock:
             mesher = self.mesher
             if resolution > 0 and resolution != self.cfg.mesher.resolution:
@@ -179,14 +191,18 @@ class Mapper:
 
     def full_mesh(self, refine: bool = True) -> trimesh.Trimesh:
         """The whole map at full resolution (also refreshes the local cache)."""
-        snapshot = self.trainer.snapshot()
+        snapshot = self.snapshot()
         with self._mesh_lock:
             mesh = self.mesher.full_mesh(snapshot)
         return self.refine(mesh) if refine else mesh
 
+    def snapshot(self):
+        """A frozen copy of the field (``NeuralSDF``), taken between two steps."""
+        return self.trainer.snapshot()
+
     def mesh_seconds(self) -> float:
         """About how long ``save_mesh`` would take now (s), from a sample of blocks meshed."""
-        snapshot = self.trainer.snapshot()
+        snapshot = self.snapshot()
         with self._mesh_lock:
             return self.mesher.estimate_seconds(snapshot)
 
