@@ -17,6 +17,7 @@ node ingests every scan as it comes and trains continuously on a time budget.
 from __future__ import annotations
 
 import dataclasses
+import pickle
 import threading
 import time
 from pathlib import Path
@@ -36,6 +37,29 @@ from .mesher import Mesher
 from .refine import refine_mesh
 from .sampling import SURFACE
 from .trainer import Trainer
+
+
+# numpy's array pickling, allowed when loading maps: it rebuilds arrays of these dtypes, nothing else
+_NUMPY_ARRAYS = [getattr(np, "_core", getattr(np, "core", None)).multiarray._reconstruct, np.ndarray, np.dtype,
+                 *(type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_, np.uint8))]
+
+
+def _tensors(state):
+    """``state`` with its numpy arrays as tensors (checkpoints hold tensors and plain data)."""
+    if isinstance(state, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(state))
+    if isinstance(state, dict):
+        return {k: _tensors(v) for k, v in state.items()}
+    return state
+
+
+def _arrays(state):
+    """The inverse of ``_tensors`` for the scan side's state (numpy arrays)."""
+    if isinstance(state, torch.Tensor):
+        return state.numpy()
+    if isinstance(state, dict):
+        return {k: _arrays(v) for k, v in state.items()}
+    return state
 
 
 class Mapper:
@@ -219,10 +243,10 @@ class Mapper:
     def save_checkpoint(self, path: str | Path) -> None:
         """Octree, decoder, training state (replay buffer, Adam's moments, generators), ingestion
         state (generator, hit map with its normals), poses and settings, for continuing later as
-        if never stopped (torch.save)."""
+        if never stopped (torch.save of tensors and plain data: loading it runs no code)."""
         with self.lock:
             state = {"config": to_flat(self.cfg), "field": self.trainer.field.state(),
-                     "trainer": self.trainer.state(), "ingest": self.front.state(),
+                     "trainer": self.trainer.state(), "ingest": _tensors(self.front.state()),
                      "poses": [(s, p.tolist()) for s, p in self.poses]}
         with atomic.atomic_path(path) as tmp:
             torch.save(state, tmp)
@@ -234,9 +258,18 @@ class Mapper:
         restarts at the last saved pose (the robot is assumed to resume where mapping stopped).
         ``front`` as for ``Mapper``."""
         try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
+            # tensors and plain data only: a map file from elsewhere cannot run code here
+            # (numpy arrays, as maps saved before their hit map was stored as tensors hold, are
+            # plain data too)
+            with torch.serialization.safe_globals(_NUMPY_ARRAYS):
+                state = torch.load(path, map_location="cpu", weights_only=True)
             saved = config_from_flat(state["config"])
-        except (OSError, RuntimeError, KeyError, EOFError) as exc:
+        except pickle.UnpicklingError as exc:
+            found = [line.strip() for line in str(exc).splitlines() if "Unsupported global" in line]
+            raise ValueError(f"{path}: refused: it holds more than tensors and plain data (a file "
+                             f"that could run code when loaded), so it is no map this package "
+                             f"wrote" + (f" ({found[0][:200]})" if found else "")) from None
+        except (OSError, RuntimeError, KeyError, EOFError, TypeError) as exc:
             raise ValueError(f"{path}: not a readable hessianforge_ros checkpoint ({exc})") from exc
         cfg = cfg or saved
         cfg.octree, cfg.decoder = saved.octree, saved.decoder
@@ -249,7 +282,7 @@ class Mapper:
             mapper.trainer.replay.load_state(state["replay"])
         # maps saved before ingestion had a state of its own kept the hit map with the trainer's
         ingest = state.get("ingest") or {"hit_map": (trainer_state or {}).get("hit_map")}
-        mapper.front.load_state(ingest)
+        mapper.front.load_state(_arrays(ingest))
         mapper.poses = [(s, np.array(p)) for s, p in state["poses"]]
         if mapper.poses:
             mapper.front.resume_at(mapper.poses[-1][1])

@@ -177,6 +177,36 @@ def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_p
     assert {"bce", "eikonal"} <= set(idle.consolidate(2))
 
 
+class _RunsCode:
+    """Unpickled, it would create the file ``marker``."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_map_file_holds_only_tensors_and_data_and_one_that_would_run_code_is_refused(tmp_path):
+    mapper = Mapper(small_config(**{"sampling.rays_per_scan": 300}), use_odometry=False)
+    origin = TRAJECTORY[0]
+    noisy, _ = scenes.scan(origin, noise=0.01, rng=np.random.default_rng(0), max_range=8.0)
+    mapper.record_pose(0.0, np.eye(4))
+    mapper.ingest(noisy, origin)
+    mapper.save_checkpoint(tmp_path / "map.pt")
+    torch.load(tmp_path / "map.pt", weights_only=True)  # no pickled object in it
+    restored = Mapper.from_checkpoint(tmp_path / "map.pt", use_odometry=False)
+    np.testing.assert_array_equal(restored.front.state()["hit_map"], mapper.front.state()["hit_map"])
+
+    marker = tmp_path / "ran"
+    state = torch.load(tmp_path / "map.pt", weights_only=True)
+    state["poses"] = _RunsCode(marker)
+    torch.save(state, tmp_path / "crafted.pt")
+    with pytest.raises(ValueError, match="refused"):
+        Mapper.from_checkpoint(tmp_path / "crafted.pt", use_odometry=False)
+    assert not marker.exists()
+
+
 @pytest.fixture(scope="module")
 def one_scan():
     """A mapper after one noiseless scan of which 200 rays were drawn: (mapper, hits (N,3),
