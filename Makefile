@@ -6,7 +6,7 @@ PYTHON ?= python3
 VENV := .venv
 REQ_HASH := $(shell sha256sum requirements.txt | cut -c1-16)
 STAMP := $(VENV)/.requirements-$(REQ_HASH)
-SOURCES := $(shell find hessianforge_ros msg_adapters params -type f -not -name '*.pyc') setup.py setup.cfg package.xml
+SOURCES := $(shell find hessianforge_ros msg_adapters params launch rviz -type f -not -name '*.pyc') setup.py setup.cfg package.xml
 
 # DDS stays on this host; each make run gets its own domain so parallel runs cannot cross-talk.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
