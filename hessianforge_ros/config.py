@@ -190,6 +190,10 @@ class NodeConfig:
     input_topic: str = _f("points", "PointCloud2 input topic (remappable)")
     map_frame: str = _f("map", "frame of the mesh, odometry and path")
     sensor_frame: str = _f("lidar", "child frame of the odometry")
+    position_covariance: float = _f(0.1, "variance of each position coordinate of ~/odometry (m^2); "
+                                    "its twist's from two poses' (m^2/s^2)", min=0.0)
+    orientation_covariance: float = _f(0.1, "variance of each rotation angle of ~/odometry (rad^2); "
+                                       "its twist's from two poses' (rad^2/s^2)", min=0.0)
     profile: str = _f("auto", "defaults sized for the device: cpu (a few cores), paper (the paper's "
                       "sizes, for a GPU), auto (paper with CUDA, else cpu)",
                       choices=["auto", "cpu", "paper"])

@@ -9,7 +9,8 @@ Topics (``~`` is the node name, ``/mapper`` by default):
 * subscribes ``node.input_topic`` (default ``points``, relative, so ``-r points:=/x`` works),
   sensor_msgs/PointCloud2, sensor-data QoS (best effort; reliable publishers match it too);
 * publishes ``~/odometry`` (nav_msgs/Odometry, one per scan, frame ``node.map_frame``, child
-  ``node.sensor_frame``, zero twist and covariances), ``~/path`` (nav_msgs/Path of every pose so
+  ``node.sensor_frame``; twist from the pose before, covariances from ``node.position_covariance``
+  and ``node.orientation_covariance``), ``~/path`` (nav_msgs/Path of every pose so
   far) and ``~/mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST chunks with stable ids;
   vanished chunks are deleted). Path and mesh are transient-local, so a late RViz gets the last one.
 
@@ -72,7 +73,8 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters.mesh_markers import mesh_to_markers
 from msg_adapters.point_cloud2 import CloudError, read_cloud
-from msg_adapters.poses import append_to_path, matrix_to_odometry, seconds_to_time, time_to_seconds
+from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, seconds_to_time,
+                                time_to_seconds)
 
 from .config import PROFILES, MapperConfig, config_from_flat, resolve_profile, setting_help, to_flat
 from .device import pick_device
@@ -132,6 +134,7 @@ class MapperNode(Node):
         self._marker_ids: set[int] = set()
         self._meshed_at_steps = -1
         self._last_stamp = None  # builtin_interfaces/Time of the latest pose
+        self._previous_pose = None  # (s, (4,4)) of the pose before, for the twist
         self._frame_noted = False
         self._closing = False
         self._throttle = Throttle()
@@ -319,7 +322,15 @@ class MapperNode(Node):
         # copied exactly rather than through float seconds.
         stamp = header if header is not None and result.pose_time == stamp_s else seconds_to_time(result.pose_time)
         self._last_stamp = stamp
-        odometry = matrix_to_odometry(result.pose, result.pose_time, ncfg.map_frame, ncfg.sensor_frame)
+        variances = [ncfg.position_covariance] * 3 + [ncfg.orientation_covariance] * 3
+        linear = angular = twist_variances = None
+        if self._previous_pose is not None and result.pose_time > self._previous_pose[0]:
+            seconds = result.pose_time - self._previous_pose[0]
+            linear, angular = body_velocity(self._previous_pose[1], result.pose, seconds)
+            twist_variances = [2.0 * v / seconds**2 for v in variances]  # a difference of two poses
+        self._previous_pose = (result.pose_time, result.pose)
+        odometry = matrix_to_odometry(result.pose, result.pose_time, ncfg.map_frame, ncfg.sensor_frame,
+                                      linear, angular, variances, twist_variances)
         odometry.header.stamp = stamp
         self.odometry_pub.publish(odometry)
         append_to_path(self.path, result.pose, result.pose_time)

@@ -130,8 +130,35 @@ def matrix_to_pose_stamped(transform, stamp: float, frame_id: str):
     return msg
 
 
+def rotation_vector(rotation) -> np.ndarray:
+    """(3, 3) rotation matrix -> (3,) axis times angle (rad), angle in [0, pi]."""
+    r = np.asarray(rotation, dtype=np.float64)
+    skew = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    angle = float(np.arctan2(0.5 * np.linalg.norm(skew), 0.5 * (np.trace(r) - 1.0)))
+    if angle < 1e-9:
+        return 0.5 * skew  # sin(angle) ~ angle
+    if np.pi - angle > 1e-6:
+        return skew * (angle / (2.0 * np.sin(angle)))
+    # near a half turn the skew part vanishes: the axis from the symmetric part
+    axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+    k = int(np.argmax(axis))
+    axis[np.arange(3) != k] = (r[k, np.arange(3) != k] + r[np.arange(3) != k, k]) / (4.0 * axis[k])
+    return axis / np.linalg.norm(axis) * angle
+
+
+def body_velocity(previous, current, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (3,) m/s and angular (3,) rad/s velocity of a frame moving from the (4, 4) pose
+    ``previous`` to ``current`` in ``seconds`` (> 0), both expressed in the current frame (the
+    twist of nav_msgs/Odometry)."""
+    previous = np.asarray(previous, dtype=np.float64)
+    current = np.asarray(current, dtype=np.float64)
+    turn = previous[:3, :3].T @ current[:3, :3]  # its axis is the same in both frames
+    linear = current[:3, :3].T @ (current[:3, 3] - previous[:3, 3]) / seconds
+    return linear, rotation_vector(turn) / seconds
+
+
 def matrix_to_odometry(transform, stamp: float, frame_id: str, child_frame_id: str,
-                       linear=None, angular=None):
+                       linear=None, angular=None, pose_covariance=None, twist_covariance=None):
     """(4, 4) T_frame_child -> rclpy ``nav_msgs.msg.Odometry``.
 
     Args:
@@ -141,8 +168,9 @@ def matrix_to_odometry(transform, stamp: float, frame_id: str, child_frame_id: s
         child_frame_id: moving frame (the sensor or body).
         linear: (3,) linear velocity (m/s) in the child frame, or None for zero.
         angular: (3,) angular velocity (rad/s) in the child frame, or None for zero.
-
-    Covariances are left zero (unknown).
+        pose_covariance, twist_covariance: (6,) variances of x, y, z (m^2, m^2/s^2) and of the
+            rotations about them (rad^2, rad^2/s^2), the diagonal of the message's 6 x 6
+            matrices; None leaves a matrix zero (unknown).
     """
     from nav_msgs.msg import Odometry
 
@@ -153,6 +181,9 @@ def matrix_to_odometry(transform, stamp: float, frame_id: str, child_frame_id: s
     for vector, values in ((msg.twist.twist.linear, linear), (msg.twist.twist.angular, angular)):
         if values is not None:
             vector.x, vector.y, vector.z = np.asarray(values, dtype=np.float64).reshape(3).tolist()
+    for target, variances in ((msg.pose, pose_covariance), (msg.twist, twist_covariance)):
+        if variances is not None:
+            target.covariance = np.diag(np.asarray(variances, dtype=np.float64).reshape(6)).reshape(36).tolist()
     return msg
 
 

@@ -399,6 +399,12 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         estimate = pose_to_matrix(last)
         assert np.linalg.norm(truth[:3, 3]) > 4.0
         assert np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) < 0.5, (estimate, truth)
+        # the twist from consecutive poses is the street's speed; covariances from the settings
+        speed = np.linalg.norm(truth[:3, 3]) / ((SCANS - 1) / lidar.rate)
+        v = last.twist.twist.linear
+        assert abs(np.linalg.norm([v.x, v.y, v.z]) - speed) < 0.3 * speed, (v, speed)
+        np.testing.assert_allclose(np.diag(np.reshape(last.pose.covariance, (6, 6))), [0.1] * 6)
+        assert min(np.diag(np.reshape(last.twist.covariance, (6, 6)))) > 0
 
         run.spin_until(lambda: has_triangles(meshes), 60.0, "a mesh MarkerArray with triangles")
 

@@ -4,9 +4,10 @@ import pytest
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 
-from msg_adapters.poses import (append_to_path, matrix_to_odometry, matrix_to_pose,
+from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, matrix_to_pose,
                                 matrix_to_pose_stamped, matrix_to_quaternion, pose_to_matrix,
-                                quaternion_to_matrix, seconds_to_time, time_to_seconds)
+                                quaternion_to_matrix, rotation_vector, seconds_to_time,
+                                time_to_seconds)
 
 
 def random_rotations(rng, n):
@@ -85,6 +86,38 @@ def test_odometry_fields():
     assert [twist.linear.x, twist.linear.y, twist.linear.z, twist.angular.z] == [0, 0, 0, 0]
     moving = matrix_to_odometry(t, 0.0, "odom", "base_link", linear=[1, 2, 3], angular=[0, 0, 0.5])
     assert (moving.twist.twist.linear.y, moving.twist.twist.angular.z) == (2.0, 0.5)
+
+
+def test_odometry_covariances_fill_the_diagonals():
+    odom = matrix_to_odometry(np.eye(4), 0.0, "odom", "base_link", pose_covariance=[1, 2, 3, 4, 5, 6],
+                              twist_covariance=[0.5] * 6)
+    pose = np.array(odom.pose.covariance).reshape(6, 6)
+    np.testing.assert_array_equal(pose, np.diag([1, 2, 3, 4, 5, 6]))
+    np.testing.assert_array_equal(np.array(odom.twist.covariance).reshape(6, 6), 0.5 * np.eye(6))
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-7, 0.3, 2.5, np.pi - 1e-9, np.pi])
+def test_rotation_vector_inverts_the_axis_angle_rotation(angle):
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    r = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k  # Rodrigues
+    got = rotation_vector(r)
+    if angle > np.pi - 1e-6:  # a half turn about -axis is the same rotation
+        got = got if got @ axis > 0 else -got
+    np.testing.assert_allclose(got, angle * axis, atol=1e-6)
+
+
+def test_body_velocity_of_a_car_turning_left():
+    # 1 m forward (x) in 0.1 s while yawing 0.05 rad left: 10 m/s forward, 0.5 rad/s about z,
+    # in the car's frame wherever the car is
+    rng = np.random.default_rng(1)
+    start = random_pose(rng, random_rotations(rng, 1)[0])
+    step = np.eye(4)
+    step[:3, :3] = quaternion_to_matrix([0.0, 0.0, np.sin(0.025), np.cos(0.025)])
+    step[0, 3] = 1.0
+    linear, angular = body_velocity(start, start @ step, 0.1)
+    np.testing.assert_allclose(angular, [0.0, 0.0, 0.5], atol=1e-9)
+    np.testing.assert_allclose(linear, step[:3, :3].T @ [10.0, 0.0, 0.0], atol=1e-9)
 
 
 def test_path_append_and_trim():
