@@ -366,10 +366,35 @@ def load_config(path: str | Path | None, node_name: str = "mapper",
         raise ConfigError(f"{path}: {exc}" if path is not None else str(exc)) from None
 
 
-def setting_help() -> dict[str, str]:
-    """``{"section.key": help text}`` of every setting."""
-    return {f"{section}.{f.name}": f.metadata["help"]
+@dataclass(frozen=True)
+class SettingSpec:
+    """What a setting accepts: its type ("bool", "int", "float", "str"), meaning, bounds (None:
+    open; ``min_exclusive``: the minimum itself is refused) and choices."""
+    type: str
+    help: str
+    min: float | None
+    max: float | None
+    min_exclusive: bool
+    choices: list[str] | None
+
+
+def setting_specs() -> dict[str, SettingSpec]:
+    """``{"section.key": SettingSpec}`` of every setting."""
+    return {f"{section}.{f.name}": SettingSpec(f.type, f.metadata["help"], f.metadata["min"],
+                                               f.metadata["max"], f.metadata["min_exclusive"],
+                                               f.metadata["choices"])
             for section, cls in _sections().items() for f in dataclasses.fields(cls)}
+
+
+def check_setting(key: str, value: Any) -> Any:
+    """``value`` validated (and converted: an integer for a float setting) for the setting ``key``;
+    ConfigError naming the key otherwise."""
+    section, _, name = key.partition(".")
+    sections = _sections()
+    fields = {f.name: f for f in dataclasses.fields(sections[section])} if section in sections else {}
+    if name not in fields:
+        raise ConfigError(f"{key}: unknown setting")
+    return _check_value(key, fields[name], value)
 
 
 def describe() -> str:

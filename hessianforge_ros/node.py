@@ -55,6 +55,7 @@ setting or argument.
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 import time
 from pathlib import Path
@@ -62,9 +63,11 @@ from pathlib import Path
 import torch
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry, Path as PathMsg
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 from sensor_msgs.msg import PointCloud2
@@ -76,7 +79,8 @@ from msg_adapters.point_cloud2 import CloudError, read_cloud
 from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, seconds_to_time,
                                 time_to_seconds)
 
-from .config import PROFILES, MapperConfig, config_from_flat, resolve_profile, setting_help, to_flat
+from .config import (PROFILES, ConfigError, MapperConfig, SettingSpec, check_setting, config_from_flat,
+                     resolve_profile, setting_specs, to_flat)
 from .device import pick_device
 from .mapper import Mapper
 from .runtime import available_cores, keep_freed_memory
@@ -99,6 +103,38 @@ class NothingMapped(RuntimeError):
     """A save was asked for before any scan was ingested."""
 
 
+# settings that act at once when set at run time (the rest are read at start and read-only)
+LIVE_SETTINGS = frozenset({
+    "node.mesh_period", "node.mesh_resolution", "node.min_share", "node.shutdown_timeout",
+    "node.save_on_shutdown", "node.position_covariance", "node.orientation_covariance",
+    "trainer.steps_per_scan", "trainer.final_steps", "refine.enabled", "refine.iterations",
+    "refine.step", "refine.gate_scale", "refine.tolerance", "refine.feature_preserving",
+    "refine.feature_angle"})
+_TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
+          "float": ParameterType.PARAMETER_DOUBLE, "str": ParameterType.PARAMETER_STRING}
+
+
+def _descriptor(key: str, spec: SettingSpec) -> ParameterDescriptor:
+    """The ROS parameter descriptor of a setting: its meaning, type, range, choices, and whether
+    it can be set at run time."""
+    d = ParameterDescriptor(description=spec.help, type=_TYPES[spec.type], read_only=key not in LIVE_SETTINGS)
+    notes = []
+    if spec.choices:
+        notes.append(f"one of {', '.join(spec.choices)}")
+    if spec.min_exclusive:
+        notes.append(f"above {spec.min}")
+    if spec.type == "float" and (spec.min is not None or spec.max is not None):
+        d.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.min) if spec.min is not None else -math.inf,
+            to_value=float(spec.max) if spec.max is not None else math.inf, step=0.0)]
+    elif spec.type == "int" and (spec.min is not None or spec.max is not None):
+        d.integer_range = [IntegerRange(from_value=int(spec.min) if spec.min is not None else -2**63,
+                                        to_value=int(spec.max) if spec.max is not None else 2**63 - 1,
+                                        step=0)]
+    d.additional_constraints = "; ".join(notes)
+    return d
+
+
 def is_ros_parameter(name: str) -> bool:
     """Parameters rclpy itself declares or reads (not mapper settings)."""
     return name in ROS_OWN_PARAMETERS or name.startswith(ROS_OWN_PREFIXES)
@@ -106,8 +142,7 @@ def is_ros_parameter(name: str) -> bool:
 
 class MapperNode(Node):
     def __init__(self, cli_args: list[str] | None = None):
-        super().__init__(NODE_NAME, cli_args=cli_args,
-                         automatically_declare_parameters_from_overrides=True)
+        super().__init__(NODE_NAME, cli_args=cli_args)
         self.cfg, self.profile = self._read_settings()  # raises ConfigError
         ncfg = self.cfg.node
         keep_freed_memory()
@@ -188,30 +223,47 @@ class MapperNode(Node):
 
     # ------------------------------------------------------------------ settings
     def _read_settings(self) -> tuple[MapperConfig, str]:
-        """Declare every setting (default: the device profile's, else MapperConfig's), read all
-        back, validate. Returns the settings and the profile's name."""
-        helps = setting_help()
-        if not self.has_parameter("node.profile"):
-            self.declare_parameter("node.profile", "auto", ParameterDescriptor(
-                description=helps["node.profile"], dynamic_typing=True))
+        """Declare every setting with its description, type and range (default: the device
+        profile's, else MapperConfig's; read-only unless it can act at once), the params file's
+        values checked first; read all back. Returns the settings and the profile's name."""
+        specs = setting_specs()
+        overrides = self._parameter_overrides  # rclpy's: the params file's and -p values
+        for name in overrides:
+            if not is_ros_parameter(name) and name not in specs:
+                check_setting(name, None)  # raises ConfigError naming the unknown key
+        for name, spec in specs.items():
+            if name in overrides:  # converted (an integer for a float) so that its type fits
+                overrides[name] = Parameter(name, value=check_setting(name, overrides[name].value))
+        self.declare_parameter("node.profile", "auto", _descriptor("node.profile", specs["node.profile"]))
         wanted = self.get_parameter("node.profile").value
-        device = self.get_parameter("trainer.device").value if self.has_parameter("trainer.device") else "auto"
+        device = overrides["trainer.device"].value if "trainer.device" in overrides else "auto"
         profile = resolve_profile(wanted, pick_device(device).type == "cuda")
         defaults = {**to_flat(MapperConfig()), **PROFILES[profile]}
         for key, default in defaults.items():
-            if not self.has_parameter(key):
-                self.declare_parameter(key, default, ParameterDescriptor(
-                    description=helps.get(key, ""), dynamic_typing=True))
-        names = self.list_parameters([], 0).names
-        values = {name: self.get_parameter(name).value for name in names if not is_ros_parameter(name)}
-        return config_from_flat(values), profile
+            if key != "node.profile":
+                self.declare_parameter(key, check_setting(key, default), _descriptor(key, specs[key]))
+        return config_from_flat({key: self.get_parameter(key).value for key in defaults}), profile
 
     def _on_set_parameters(self, params):
+        """``ros2 param set`` of a setting that acts at once (LIVE_SETTINGS): checked, then applied;
+        the others are read-only (rclpy refuses them before this is called)."""
+        checked = {}
         for p in params:
-            if not is_ros_parameter(p.name):
-                return SetParametersResult(
-                    successful=False,
-                    reason=f"{p.name}: settings are read at start; restart the node to change it")
+            if is_ros_parameter(p.name):
+                continue
+            try:
+                checked[p.name] = check_setting(p.name, p.value)
+            except ConfigError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        for key, value in checked.items():
+            section, _, name = key.partition(".")
+            setattr(getattr(self.cfg, section), name, value)
+            apply = {"node.mesh_period": lambda v: setattr(self.meshing, "period", v),
+                     "node.min_share": lambda v: setattr(self.pacer, "min_share", v),
+                     "trainer.steps_per_scan": lambda v: setattr(self.training, "steps_per_scan", v)}.get(key)
+            if apply is not None:
+                apply(value)
+            self.get_logger().info(f"{key} set to {value!r}")
         return SetParametersResult(successful=True)
 
     # ------------------------------------------------------------------ logging

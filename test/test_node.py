@@ -299,6 +299,46 @@ class MapperRun:
 
 
 @pytest.mark.ros
+def test_parameters_carry_their_description_and_range_and_the_live_ones_can_be_set(prefix, tmp_path, monkeypatch):
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import DescribeParameters, SetParameters
+
+    # an integer for a float setting in the params file is taken as the float it means
+    with MapperRun(prefix, tmp_path, monkeypatch, {**SMALL_SETTINGS, "node.mesh_period": 3}) as run:
+        describe = run.node.create_client(DescribeParameters, "/mapper/describe_parameters")
+        run.spin_until(describe.service_is_ready, 90.0, "the parameter services")
+        names = ["node.mesh_period", "octree.leaf_size", "trainer.steps_per_scan", "octree.levels"]
+        future = describe.call_async(DescribeParameters.Request(names=names))
+        run.spin_until(future.done, 30.0, "the descriptors")
+        found = {d.name: d for d in future.result().descriptors}
+        period, leaf, steps, levels = (found[n] for n in names)
+        assert period.type == ParameterType.PARAMETER_DOUBLE and not period.read_only
+        assert "mesh publications" in period.description
+        assert period.floating_point_range[0].from_value == 0.0
+        assert leaf.read_only and leaf.description and "above 0.0" in leaf.additional_constraints
+        assert steps.type == ParameterType.PARAMETER_INTEGER and not steps.read_only
+        assert (levels.integer_range[0].from_value, levels.integer_range[0].to_value) == (1, 8)
+
+        set_params = run.node.create_client(SetParameters, "/mapper/set_parameters")
+
+        def set_value(name, value):
+            kind = (ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+                    if isinstance(value, float) else
+                    ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value))
+            future = set_params.call_async(SetParameters.Request(parameters=[ParameterMsg(name=name, value=kind)]))
+            run.spin_until(future.done, 30.0, f"setting {name}")
+            return future.result().results[0]
+
+        assert set_value("node.mesh_period", 4.5).successful
+        assert set_value("trainer.steps_per_scan", 2).successful
+        refused = set_value("octree.leaf_size", 0.3)
+        assert not refused.successful and "read-only" in refused.reason
+        assert not set_value("node.mesh_period", -1.0).successful  # out of its range
+        assert not set_value("node.mesh_period", 0.0).successful  # the minimum is excluded
+        run.spin_until(lambda: "node.mesh_period set to 4.5" in run.text(), 10.0, "the log of the set")
+
+
+@pytest.mark.ros
 def test_sigterm_before_any_scan_exits_cleanly_and_writes_nothing(prefix, tmp_path, monkeypatch):
     from std_srvs.srv import Trigger
 
