@@ -38,10 +38,12 @@ from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
 from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
 from hessianforge_ros.front_end import FrontEnd  # noqa: E402
 from hessianforge_ros.mapper import Mapper  # noqa: E402
+from hessianforge_ros.tiles import MeshTiles  # noqa: E402
 from hessianforge_ros.runtime import keep_freed_memory  # noqa: E402
 from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
 
 TRAJECTORY = Trajectory()  # the sensor path, from rest (the simulated sweeps and the drift's truth)
+UPDATE_SCANS = 5  # scans between the two meshes whose difference the mesh update sends
 FRONT_STAGES = ("decode", "odometry", "select", "leaves", "normals", "samples")
 APPLY_STAGES = ("allocation", "seen_marks", "support", "replay_insert")
 
@@ -89,6 +91,7 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
     mapper = Mapper(cfg, use_odometry=False, front=front)
     decode = decoder()
     rows, step_profiles = [], []
+    tiles = MeshTiles.for_mesher(cfg.mesher.block_cells, cfg.node.mesh_resolution or cfg.mesher.resolution)
     for k, (points, times, _) in enumerate(sweeps):
         row = {"scan": k, "points": int(len(points))}
         if decode is not None:
@@ -103,6 +106,9 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
         row["rays"] = update.rays
         for _ in range(steps):
             step_profiles.append(mapper.profiled_step())
+        if k == len(sweeps) - 1 - UPDATE_SCANS:  # the mesh an update after UPDATE_SCANS scans starts from
+            earlier = mapper.local_mesh(resolution=cfg.node.mesh_resolution)
+            tiles.update(earlier.vertices, earlier.faces)
         rows.append(row)
         print(f"{k:>4} {len(points):>8} " + " ".join(f"{1e3 * row.get(s, float('nan')):>9.1f}"
                                                      for s in (*FRONT_STAGES, *APPLY_STAGES)), flush=True)
@@ -117,14 +123,20 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
     started = time.perf_counter()
     mesh = mapper.local_mesh(resolution=cfg.node.mesh_resolution)  # as the node publishes it
     mesh_s = time.perf_counter() - started
-    markers_s = publish_s = None
+    markers_s = publish_s = update_bytes = whole_bytes = None
+    changed, removed = tiles.update(mesh.vertices, mesh.faces)
     try:
-        from msg_adapters.mesh_markers import mesh_to_markers
+        from rclpy.serialization import serialize_message
+
+        from msg_adapters.mesh_markers import height_range, tiles_to_markers
+        heights = height_range(mesh.vertices)
         started = time.perf_counter()
-        markers, _ = mesh_to_markers(mesh.vertices, mesh.faces, cfg.node.map_frame, 0.0,
-                                     cfg.node.marker_max_triangles)
+        markers = tiles_to_markers(changed, removed, cfg.node.map_frame, 0.0, heights)
         markers_s = time.perf_counter() - started
         publish_s = publish_once(markers)
+        update_bytes = len(serialize_message(markers))
+        whole_bytes = len(serialize_message(tiles_to_markers(tiles.current, set(), cfg.node.map_frame,
+                                                             0.0, heights)))
     except ImportError:  # no ROS message packages here
         pass
 
@@ -145,6 +157,8 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
         "odometry_drift_m": float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3])),
         "distance_travelled_m": float(np.linalg.norm(truth[:3, 3])),
         "local_mesh_s": mesh_s, "markers_s": markers_s, "publish_s": publish_s,
+        "mesh_update": {"scans": UPDATE_SCANS, "tiles_changed": len(changed), "tiles_removed": len(removed),
+                        "tiles": len(tiles.current), "bytes": update_bytes, "whole_mesh_bytes": whole_bytes},
         "mesh_vertices": int(len(mesh.vertices)), "mesh_faces": int(len(mesh.faces)),
         "memory_mb": {part: size / 2**20 for part, size in mapper.memory().items()},
         "device": str(mapper.device),
@@ -213,6 +227,11 @@ def main(argv=None) -> int:
                     (("markers", "markers_s"), ("publish", "publish_s")) if summary[key] is not None)
     print(f"local mesh          {summary['local_mesh_s']:8.2f} s ({summary['mesh_vertices']} "
           f"vertices, {summary['mesh_faces']} faces){extra}")
+    update = summary["mesh_update"]
+    if update["bytes"] is not None:
+        print(f"mesh update         {update['bytes'] / 1e6:8.2f} MB: {update['tiles_changed']} of "
+              f"{update['tiles']} tiles changed, {update['tiles_removed']} removed, in "
+              f"{update['scans']} scans (the whole mesh: {update['whole_mesh_bytes'] / 1e6:.2f} MB)")
 
     payload = {"torch": torch.__version__, "torch_threads": torch.get_num_threads(),
                "params": str(args.params) if args.params else "profile:cpu", "seed": args.seed,

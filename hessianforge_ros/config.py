@@ -208,7 +208,6 @@ class NodeConfig:
     mesh_resolution: float = _f(0.0, "grid step (m) of the published mesh (0: mesher.resolution, the saved "
                                 "mesh's)", min=0.0)
     status_period: float = _f(5.0, "seconds between status log lines", min=0.0, min_exclusive=True)
-    marker_max_triangles: int = _f(65536, "triangles per mesh marker chunk", min=1)
     output_dir: str = _f("out", "where save_mesh / save_map / shutdown write files")
     map_file: str = _f("", "checkpoint to continue mapping from (empty: start fresh)")
     save_on_shutdown: bool = _f(True, "save mesh and poses on SIGINT/SIGTERM")

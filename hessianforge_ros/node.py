@@ -11,8 +11,9 @@ Topics (``~`` is the node name, ``/mapper`` by default):
 * publishes ``~/odometry`` (nav_msgs/Odometry, one per scan, frame ``node.map_frame``, child
   ``node.sensor_frame``; twist from the pose before, covariances from ``node.position_covariance``
   and ``node.orientation_covariance``), ``~/path`` (nav_msgs/Path of every pose so
-  far) and ``~/mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST chunks with stable ids;
-  vanished chunks are deleted). Path and mesh are transient-local, so a late RViz gets the last one.
+  far) and ``~/mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST markers, one per tile of the
+  map, ``tiles.MeshTiles``: each update holds only the tiles that changed and DELETEs for those
+  gone, a new subscriber gets the whole mesh once). Path and mesh are transient-local.
 
 Services (std_srvs/Trigger): ``~/save_mesh`` writes ``node.output_dir``/mesh.ply (whole map at full
 resolution, refined, written atomically) and answers with its path; ``~/save_map`` writes the
@@ -74,7 +75,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from msg_adapters.mesh_markers import mesh_to_markers
+from msg_adapters.mesh_markers import height_range, tiles_to_markers
 from msg_adapters.point_cloud2 import CloudError, read_cloud
 from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, seconds_to_time,
                                 time_to_seconds)
@@ -84,6 +85,7 @@ from .config import (PROFILES, ConfigError, MapperConfig, SettingSpec, check_set
 from .device import pick_device
 from .mapper import Mapper
 from .runtime import available_cores, keep_freed_memory
+from .tiles import MeshTiles
 from .workers import (Failure, FrontEndProcess, MeshWorker, Pacer, PoseResult, Throttle, TrainingWorker,
                       UpdateResult)
 
@@ -166,7 +168,10 @@ class MapperNode(Node):
         self.mesh_size = (0, 0)
         self._ids = itertools.count()
         self._stamps: dict[int, tuple[Time, float]] = {}  # scan id -> (header stamp, seconds)
-        self._marker_ids: set[int] = set()
+        mesh_grid = self.cfg.node.mesh_resolution or self.cfg.mesher.resolution
+        self.tiles = MeshTiles.for_mesher(self.cfg.mesher.block_cells, mesh_grid)
+        self._heights = (0.0, 1.0)  # the span of the mesh's height colours (m)
+        self._subscribers = 0  # to ~/mesh at the latest meshing
         self._meshed_at_steps = -1
         self._last_stamp = None  # builtin_interfaces/Time of the latest pose
         self._previous_pose = None  # (s, (4,4)) of the pose before, for the twist
@@ -392,27 +397,33 @@ class MapperNode(Node):
 
     # ------------------------------------------------------------------ mesh
     def _mesh_if_watched(self) -> None:
-        """The meshing thread's work: a mesh only while someone subscribes to it."""
-        if not self._closing and self.mesh_pub.get_subscription_count() > 0:
-            self.publish_mesh()
+        """The meshing thread's work: a mesh only while someone subscribes to it; the whole mesh
+        once more when a subscriber joined (a late one holds only the last update's tiles)."""
+        subscribers = 0 if self._closing else self.mesh_pub.get_subscription_count()
+        if subscribers > 0:
+            self.publish_mesh(whole=subscribers > self._subscribers)
+        self._subscribers = subscribers
 
-    def publish_mesh(self) -> None:
-        """Re-mesh around the sensor and publish the markers, if the field changed."""
-        steps = self.mapper.stats.steps
-        if not self.mapped() or steps == self._meshed_at_steps:
+    def publish_mesh(self, whole: bool = False) -> None:
+        """Re-mesh around the sensor if the field changed and publish the tiles that changed (and
+        removals); ``whole``: every tile of the mesh."""
+        if not self.mapped():
             return
-        started = time.monotonic()
-        mesh = self.mapper.local_mesh(resolution=self.cfg.node.mesh_resolution)
+        steps = self.mapper.stats.steps
+        changed, removed = {}, set()
+        if steps != self._meshed_at_steps:
+            mesh = self.mapper.local_mesh(resolution=self.cfg.node.mesh_resolution)
+            changed, removed = self.tiles.update(mesh.vertices, mesh.faces)
+            self._heights = height_range(mesh.vertices)
+            self.mesh_size = (len(mesh.vertices), len(mesh.faces))
+            self._meshed_at_steps = steps
+        if whole:
+            changed = self.tiles.current
+        if not changed and not removed:
+            return
         stamp = time_to_seconds(self._last_stamp) if self._last_stamp is not None else 0.0
-        markers, self._marker_ids = mesh_to_markers(
-            mesh.vertices, mesh.faces, self.cfg.node.map_frame, stamp,
-            self.cfg.node.marker_max_triangles, self._marker_ids)
-        if markers.markers:
-            self.mesh_pub.publish(markers)
-        self.mesh_size = (len(mesh.vertices), len(mesh.faces))
-        self._meshed_at_steps = steps
-        self.get_logger().debug(f"mesh: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces in "
-                                f"{len(markers.markers)} markers, {time.monotonic() - started:.2f} s")
+        self.mesh_pub.publish(tiles_to_markers(changed, removed, self.cfg.node.map_frame, stamp,
+                                               self._heights))
 
     # ------------------------------------------------------------------ files
     def mapped(self) -> bool:

@@ -52,11 +52,18 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 
 
-def _palette_indices(vertices, faces, color_by: str) -> tuple[np.ndarray, np.ndarray]:
-    """Quantised per-vertex colours: ((P, 3) RGB palette, (V,) index into it per vertex)."""
+def height_range(vertices: np.ndarray) -> tuple[float, float]:
+    """The heights (m) the height colormap spans: the 2nd and 98th percentile of z."""
+    lo, hi = np.percentile(np.asarray(vertices)[:, 2], [2.0, 98.0]) if len(vertices) else (0.0, 1.0)
+    return float(lo), float(hi)
+
+
+def _palette_indices(vertices, faces, color_by: str, heights=None) -> tuple[np.ndarray, np.ndarray]:
+    """Quantised per-vertex colours: ((P, 3) RGB palette, (V,) index into it per vertex);
+    ``heights`` (lo, hi) m: the span of the height colormap (default: this mesh's)."""
     if color_by == "height":
         z = vertices[:, 2]
-        lo, hi = np.percentile(z, [2.0, 98.0])
+        lo, hi = heights if heights is not None else height_range(vertices)
         scaled = (z - lo) / (hi - lo) if hi > lo else np.full_like(z, 0.5)
         index = np.rint(np.clip(scaled, 0.0, 1.0) * (PALETTE_LEVELS - 1)).astype(np.int64)
         return colormap(np.linspace(0.0, 1.0, PALETTE_LEVELS)), index
@@ -92,9 +99,7 @@ def mesh_to_markers(vertices, faces, frame_id: str, stamp: float, max_triangles:
         (identity pose, scale 1, opaque), then one DELETE marker per id in ``previous_ids`` that is
         not in ``ids``. An empty mesh gives only DELETE markers and an empty ``ids``.
     """
-    from geometry_msgs.msg import Point
-    from std_msgs.msg import ColorRGBA
-    from visualization_msgs.msg import Marker, MarkerArray
+    from visualization_msgs.msg import MarkerArray
 
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
@@ -110,6 +115,27 @@ def mesh_to_markers(vertices, faces, frame_id: str, stamp: float, max_triangles:
     if max_triangles < 1:
         raise ValueError(f"max_triangles must be >= 1, got {max_triangles}")
 
+    marker = _marker_factory(frame_id, stamp, ns)
+    array = MarkerArray()
+    ids = set()
+    if len(faces):
+        faces = faces.astype(np.int64)
+        points, colors = _vertex_objects(vertices, faces, color_by, None)
+        for k, start in enumerate(range(0, len(faces), max_triangles)):
+            array.markers.append(_filled(marker(k, ADD), faces[start:start + max_triangles], points, colors))
+            ids.add(k)
+    for stale in sorted(set(previous_ids) - ids):
+        array.markers.append(marker(stale, DELETE))
+    return array, ids
+
+
+ADD, DELETE = 0, 2  # visualization_msgs/Marker actions
+
+
+def _marker_factory(frame_id: str, stamp: float, ns: str):
+    """marker(id, action) -> an empty TRIANGLE_LIST Marker (identity pose, scale 1, opaque)."""
+    from visualization_msgs.msg import Marker
+
     time_msg = seconds_to_time(stamp)
 
     def marker(marker_id: int, action: int) -> Marker:
@@ -120,22 +146,41 @@ def mesh_to_markers(vertices, faces, frame_id: str, stamp: float, max_triangles:
         m.scale.x = m.scale.y = m.scale.z = 1.0
         m.color.r = m.color.g = m.color.b = m.color.a = 1.0
         return m
+    return marker
 
+
+def _vertex_objects(vertices, faces, color_by: str, heights):
+    """One shared Point and ColorRGBA per vertex (see the module notes)."""
+    from geometry_msgs.msg import Point
+    from std_msgs.msg import ColorRGBA
+
+    points = [Point(x=x, y=y, z=z, check_fields=False) for x, y, z in vertices.tolist()]
+    rgb, color_index = _palette_indices(vertices, faces, color_by, heights)
+    palette = [ColorRGBA(r=r, g=g, b=b, a=1.0, check_fields=False) for r, g, b in rgb.tolist()]
+    return points, [palette[i] for i in color_index.tolist()]
+
+
+def _filled(m, faces, points, colors):
+    corners = faces.reshape(-1).tolist()
+    m.points = [points[i] for i in corners]
+    m.colors = [colors[i] for i in corners]
+    return m
+
+
+def tiles_to_markers(tiles, removed, frame_id: str, stamp: float, heights, color_by: str = "height",
+                     ns: str = "mesh"):
+    """Tiles of a mesh (``tiles.MeshTiles``) -> rclpy ``visualization_msgs.msg.MarkerArray``: one
+    ADD marker per tile of ``tiles`` ({id: (vertices (V,3) m, faces (F,3))}), its id the tile's,
+    and one DELETE marker per id in ``removed``. ``heights`` (lo, hi) m: the span of the height
+    colormap, the same for every tile (``height_range`` of the whole mesh)."""
+    from visualization_msgs.msg import MarkerArray
+
+    marker = _marker_factory(frame_id, stamp, ns)
     array = MarkerArray()
-    ids = set()
-    if len(faces):
-        faces = faces.astype(np.int64)
-        points = [Point(x=x, y=y, z=z, check_fields=False) for x, y, z in vertices.tolist()]
-        rgb, color_index = _palette_indices(vertices, faces, color_by)
-        palette = [ColorRGBA(r=r, g=g, b=b, a=1.0, check_fields=False) for r, g, b in rgb.tolist()]
-        colors = [palette[i] for i in color_index.tolist()]
-        for k, start in enumerate(range(0, len(faces), max_triangles)):
-            corners = faces[start:start + max_triangles].reshape(-1).tolist()
-            m = marker(k, Marker.ADD)
-            m.points = [points[i] for i in corners]
-            m.colors = [colors[i] for i in corners]
-            array.markers.append(m)
-            ids.add(k)
-    for stale in sorted(set(previous_ids) - ids):
-        array.markers.append(marker(stale, Marker.DELETE))
-    return array, ids
+    for tile, (vertices, faces) in sorted(tiles.items()):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        points, colors = _vertex_objects(vertices, faces, color_by, heights)
+        array.markers.append(_filled(marker(int(tile), ADD), faces, points, colors))
+    array.markers.extend(marker(int(tile), DELETE) for tile in sorted(removed))
+    return array
