@@ -43,7 +43,7 @@ from hessianforge_ros.runtime import keep_freed_memory  # noqa: E402
 from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
 
 TRAJECTORY = Trajectory()  # the sensor path, from rest (the simulated sweeps and the drift's truth)
-UPDATE_SCANS = 5  # scans between the two meshes whose difference the mesh update sends
+UPDATE_SCANS = 10  # scans between two meshes along the drive (the last difference is the update measured)
 FRONT_STAGES = ("decode", "odometry", "select", "leaves", "normals", "samples")
 APPLY_STAGES = ("allocation", "seen_marks", "support", "replay_insert")
 
@@ -106,7 +106,8 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
         row["rays"] = update.rays
         for _ in range(steps):
             step_profiles.append(mapper.profiled_step())
-        if k == len(sweeps) - 1 - UPDATE_SCANS:  # the mesh an update after UPDATE_SCANS scans starts from
+        if (len(sweeps) - 1 - k) % UPDATE_SCANS == 0 and k < len(sweeps) - 1:
+            # meshes along the drive, as the node makes them: the map's tiles accumulate
             earlier = mapper.local_mesh(resolution=cfg.node.mesh_resolution)
             tiles.update(earlier.vertices, earlier.faces)
         rows.append(row)
