@@ -3,7 +3,7 @@
 ``FrontEnd`` poses a scan (KISS-ICP, or a given pose) and prepares what it adds to the map
 (``ingest.Ingestor.prepare``: leaves, seen-free marks, normals, samples). It holds no part of the
 neural field, so it can run anywhere: in the mapper's own thread (``map``, the benchmarks) or in a
-process of its own beside training (the node: ``workers.FrontEndProcess``).
+process of its own beside training (the node: ``front_end_process.FrontEndProcess``).
 """
 from __future__ import annotations
 

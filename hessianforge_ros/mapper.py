@@ -6,7 +6,7 @@ The node and the offline ``map`` tool both drive a ``Mapper``, and nothing else 
 * ``ingest`` adds a posed scan to the map (allocation, seen-free marks, normals, samples into the
   replay buffer); ``prepare`` / ``apply`` are its two halves. Registration and ``prepare`` are the
   ``front`` (``front_end.FrontEnd``), free of the field: the node runs them in a process of its
-  own (``workers.FrontEndProcess``) and hands the results to ``record_pose`` and ``apply``;
+  own (``front_end_process.FrontEndProcess``) and hands the results to ``record_pose`` and ``apply``;
 * ``train`` runs optimiser steps on the replay buffer, ``consolidate`` the final ones;
 * ``local_mesh`` / ``full_mesh`` mesh a frozen snapshot of the field, so meshing never blocks
   training for long; ``save_*`` / ``from_checkpoint`` write and read files.

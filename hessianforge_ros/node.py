@@ -1,7 +1,7 @@
 """The ``mapper`` ROS 2 node: PointCloud2 scans in; odometry, path and mesh markers out.
 
 A thin shell around :class:`hessianforge_ros.mapper.Mapper` (training, meshing, files) and a
-:class:`hessianforge_ros.workers.FrontEndProcess` (odometry and each scan's map update, in a process
+:class:`hessianforge_ros.front_end_process.FrontEndProcess` (odometry and each scan's map update, in a process
 of its own); all the mapping happens there. ``tools/mapper.py`` is the executable's entry point.
 
 Topics (``~`` is the node name, ``/mapper`` by default):
@@ -56,7 +56,6 @@ setting or argument.
 from __future__ import annotations
 
 import itertools
-import math
 import threading
 import time
 from pathlib import Path
@@ -64,8 +63,7 @@ from pathlib import Path
 import torch
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry, Path as PathMsg
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -80,21 +78,19 @@ from msg_adapters.point_cloud2 import CloudError, read_cloud
 from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, seconds_to_time,
                                 time_to_seconds)
 
-from .config import (PROFILES, ConfigError, MapperConfig, SettingSpec, check_setting, config_from_flat,
-                     resolve_profile, setting_specs, to_flat)
+from .config import (PROFILES, ConfigError, MapperConfig, check_setting, config_from_flat, resolve_profile,
+                     setting_specs, to_flat)
 from .device import pick_device
+from .front_end_process import Failure, FrontEndProcess, PoseResult, UpdateResult
 from .mapper import Mapper
+from .node_parameters import descriptor, is_ros_parameter
 from .runtime import available_cores, keep_freed_memory
 from .tiles import MeshTiles
-from .workers import (Failure, FrontEndProcess, MeshWorker, Pacer, PoseResult, Throttle, TrainingWorker,
-                      UpdateResult)
+from .workers import MeshWorker, Pacer, Throttle, TrainingWorker
 
 NODE_NAME = "mapper"
 FRONT_END_START_S = 120.0  # seconds the front-end process may take to start
 SAVE_MARGIN = 1.3  # the save's estimate (its meshing) widened for the refinement and the writing
-# Parameters every rclpy node may carry; they are not mapper settings.
-ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
-ROS_OWN_PREFIXES = ("qos_overrides.",)
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -103,43 +99,6 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Relia
 
 class NothingMapped(RuntimeError):
     """A save was asked for before any scan was ingested."""
-
-
-# settings that act at once when set at run time (the rest are read at start and read-only)
-LIVE_SETTINGS = frozenset({
-    "node.mesh_period", "node.mesh_resolution", "node.min_share", "node.shutdown_timeout",
-    "node.save_on_shutdown", "node.position_covariance", "node.orientation_covariance",
-    "trainer.steps_per_scan", "trainer.final_steps", "refine.enabled", "refine.iterations",
-    "refine.step", "refine.gate_scale", "refine.tolerance", "refine.feature_preserving",
-    "refine.feature_angle"})
-_TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
-          "float": ParameterType.PARAMETER_DOUBLE, "str": ParameterType.PARAMETER_STRING}
-
-
-def _descriptor(key: str, spec: SettingSpec) -> ParameterDescriptor:
-    """The ROS parameter descriptor of a setting: its meaning, type, range, choices, and whether
-    it can be set at run time."""
-    d = ParameterDescriptor(description=spec.help, type=_TYPES[spec.type], read_only=key not in LIVE_SETTINGS)
-    notes = []
-    if spec.choices:
-        notes.append(f"one of {', '.join(spec.choices)}")
-    if spec.min_exclusive:
-        notes.append(f"above {spec.min}")
-    if spec.type == "float" and (spec.min is not None or spec.max is not None):
-        d.floating_point_range = [FloatingPointRange(
-            from_value=float(spec.min) if spec.min is not None else -math.inf,
-            to_value=float(spec.max) if spec.max is not None else math.inf, step=0.0)]
-    elif spec.type == "int" and (spec.min is not None or spec.max is not None):
-        d.integer_range = [IntegerRange(from_value=int(spec.min) if spec.min is not None else -2**63,
-                                        to_value=int(spec.max) if spec.max is not None else 2**63 - 1,
-                                        step=0)]
-    d.additional_constraints = "; ".join(notes)
-    return d
-
-
-def is_ros_parameter(name: str) -> bool:
-    """Parameters rclpy itself declares or reads (not mapper settings)."""
-    return name in ROS_OWN_PARAMETERS or name.startswith(ROS_OWN_PREFIXES)
 
 
 class MapperNode(Node):
@@ -239,14 +198,14 @@ class MapperNode(Node):
         for name, spec in specs.items():
             if name in overrides:  # converted (an integer for a float) so that its type fits
                 overrides[name] = Parameter(name, value=check_setting(name, overrides[name].value))
-        self.declare_parameter("node.profile", "auto", _descriptor("node.profile", specs["node.profile"]))
+        self.declare_parameter("node.profile", "auto", descriptor("node.profile", specs["node.profile"]))
         wanted = self.get_parameter("node.profile").value
         device = overrides["trainer.device"].value if "trainer.device" in overrides else "auto"
         profile = resolve_profile(wanted, pick_device(device).type == "cuda")
         defaults = {**to_flat(MapperConfig()), **PROFILES[profile]}
         for key, default in defaults.items():
             if key != "node.profile":
-                self.declare_parameter(key, check_setting(key, default), _descriptor(key, specs[key]))
+                self.declare_parameter(key, check_setting(key, default), descriptor(key, specs[key]))
         return config_from_flat({key: self.get_parameter(key).value for key in defaults}), profile
 
     def _on_set_parameters(self, params):

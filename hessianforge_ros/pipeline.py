@@ -36,7 +36,7 @@ def _in_process(front, scans, given_pose):
 
 def _pipelined(front, scans, given_pose, source):
     """The same from a ``FrontEndProcess``: scan k+1 is prepared while scan k trains."""
-    from .workers import Failure, PoseResult, UpdateResult
+    from .front_end_process import Failure, PoseResult, UpdateResult
     waiting, poses, ids = collections.deque(), {}, itertools.count()
     scans = iter(scans)
 
@@ -86,7 +86,7 @@ def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = N
     front = None
     try:
         if pipelined:
-            from .workers import FrontEndProcess
+            from .front_end_process import FrontEndProcess
             front = FrontEndProcess(cfg, use_odometry)
             if not front.ready.wait(120.0) or not front.alive:
                 raise RuntimeError("the front-end process did not start")

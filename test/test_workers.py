@@ -8,8 +8,8 @@ import numpy as np
 
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
-from hessianforge_ros.workers import (BACKGROUND_NICENESS, Failure, FrontEndProcess, MeshWorker,
-                                      Pacer, Throttle, TrainingWorker, UpdateResult)
+from hessianforge_ros.front_end_process import Failure, FrontEndProcess, UpdateResult
+from hessianforge_ros.workers import BACKGROUND_NICENESS, MeshWorker, Pacer, Throttle, TrainingWorker
 
 
 def test_throttle_admits_one_message_per_kind_and_period():
