@@ -389,6 +389,30 @@ def test_replay_reaches_a_subscriber(tiny_bag, ros_node):
 
 
 @pytest.mark.ros
+def test_replay_clock_follows_the_bag_time(tiny_bag, ros_node):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import PointCloud2
+
+    node, executor = ros_node
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    clocks, clouds = [], []
+    node.create_subscription(Clock, "/clock", clocks.append, qos)
+    node.create_subscription(PointCloud2, "/points", clouds.append, qos)
+    stamps = [timestamp for topic, _, timestamp, _ in read_bag(tiny_bag) if topic == "/points"]
+    with _replay([tiny_bag, "--wait-for-subscribers", "--wait-timeout", "20", "--topics", "/points",
+                  "--clock", "50"]) as proc:
+        _spin_until(executor, lambda: len(clouds) >= 3, proc, 30.0)
+        out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0, err
+    executor.spin_once(timeout_sec=0.5)
+    times = [c.clock.sec * 10**9 + c.clock.nanosec for c in clocks]
+    assert set(stamps) <= set(times)  # the clock at every message's time
+    assert times == sorted(times) and len(times) > len(stamps)  # and in between, never back
+    assert min(times) >= stamps[0] and max(times) <= stamps[-1]
+
+
+@pytest.mark.ros
 def test_replay_loops_until_interrupted(tiny_bag, ros_node):
     from nav_msgs.msg import Odometry
     from rclpy.qos import qos_profile_sensor_data

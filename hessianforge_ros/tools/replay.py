@@ -2,12 +2,15 @@
 
     replay BAG [--rate R] [--loop] [--start S] [--duration D] [--remap /a:=/b ...]
                [--topics /a ...] [--wait-for-subscribers [N]] [--qos sensor|reliable]
+               [--clock [HZ]]
 
 The stored CDR bytes are published as they are (no decoding), through rclpy publishers of the
 message type recorded in the bag, so any type whose ROS 2 package is installed can be replayed.
 Message ``k`` goes out ``(t_k - t_0) / R`` seconds of wall time after the first, where ``t`` is
 the record time in the bag. SIGINT (Ctrl-C) or SIGTERM stops the replay cleanly between two
-messages (the counts printed are exact). With ``--qos reliable`` the replay waits at the end, up
+messages (the counts printed are exact). ``--clock`` also publishes rosgraph_msgs/Clock on ``/clock``
+with the bag's time (``HZ`` times a wall second, default 100, and at every message), so nodes with
+``use_sim_time:=true`` follow the bag (with ``--loop`` the clock jumps back at each pass). With ``--qos reliable`` the replay waits at the end, up
 to 5 s per topic, until the subscribers have acknowledged the last messages (with Fast DDS' default
 heartbeat period that takes up to about 3 s), so that none is lost when the process exits.
 
@@ -32,6 +35,7 @@ QOS_CHOICES = ("reliable", "sensor")
 RELIABLE_DEPTH = 10  # messages kept for retransmission per reliable publisher
 ACK_TIMEOUT = 5.0  # s to wait at the end for reliable subscribers to acknowledge everything
 POLL_PERIOD = 0.05  # s between subscriber-count checks
+CLOCK_HZ = 100.0  # /clock messages a wall second with --clock
 
 
 def message_class(msgtype: str):
@@ -46,6 +50,18 @@ def message_class(msgtype: str):
     except (ImportError, AttributeError):
         raise ValueError(f"message type {msgtype} is not available here "
                          f"(is the ROS 2 package {package} installed?)") from None
+
+
+def _clock_publisher(node, qos: str):
+    """A function that publishes a bag time (ns) as rosgraph_msgs/Clock on /clock."""
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+
+    publisher = node.create_publisher(Clock, "/clock", _qos(qos))
+
+    def publish(stamp_ns: int) -> None:
+        publisher.publish(Clock(clock=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)))
+    return publish
 
 
 def _qos(name: str):
@@ -96,6 +112,9 @@ def _parser() -> argparse.ArgumentParser:
                              "subscribers (N defaults to 1 when the flag is given alone)")
     parser.add_argument("--wait-timeout", type=float, default=30.0, metavar="SECONDS",
                         help="how long --wait-for-subscribers waits before giving up")
+    parser.add_argument("--clock", type=float, nargs="?", const=CLOCK_HZ, default=0.0, metavar="HZ",
+                        help=f"publish /clock with the bag's time, HZ times a second (default "
+                             f"{CLOCK_HZ:.0f}) and at every message")
     parser.add_argument("--qos", choices=QOS_CHOICES, default="reliable",
                         help=f"publisher QoS: reliable (keep last {RELIABLE_DEPTH}, volatile) or "
                              "sensor (best effort, keep last 5, as drivers publish)")
@@ -131,8 +150,10 @@ def _wait_for_subscribers(publishers: dict, minimum: int, timeout: float,
 
 
 def _play(bag: Path, publishers: dict, window: tuple[int | None, int | None], rate: float,
-          loop: bool, total: int | None, counts: Counter, stop: _StopRequest) -> None:
-    """Publish the bag's messages with their recorded spacing scaled by 1 / ``rate``."""
+          loop: bool, total: int | None, counts: Counter, stop: _StopRequest, clock=None,
+          clock_hz: float = CLOCK_HZ) -> None:
+    """Publish the bag's messages with their recorded spacing scaled by 1 / ``rate``; ``clock``
+    (called with the bag time in ns): at every message and ``clock_hz`` times a second between."""
     with tqdm(total=total, desc="replay", unit="msg") as bar:
         passes = 0
         while True:
@@ -144,9 +165,15 @@ def _play(bag: Path, publishers: dict, window: tuple[int | None, int | None], ra
             for topic, _, timestamp, raw in read_bag(bag, list(publishers), *window):
                 if wall0 is None:
                     wall0, bag0 = time.monotonic(), timestamp
-                stop.sleep_until(wall0 + (timestamp - bag0) * 1e-9 / rate)
+                due = wall0 + (timestamp - bag0) * 1e-9 / rate
+                while clock is not None and not stop.requested and time.monotonic() + 1.0 / clock_hz < due:
+                    stop.sleep_until(time.monotonic() + 1.0 / clock_hz)
+                    clock(bag0 + round((time.monotonic() - wall0) * rate * 1e9))
+                stop.sleep_until(due)
                 if stop.requested:
                     return
+                if clock is not None:
+                    clock(timestamp)
                 publishers[topic].publish(raw)
                 counts[topic] += 1
                 bar.update()
@@ -162,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--rate and --duration must be > 0, --start >= 0")
     if args.wait_for_subscribers < 0 or args.wait_timeout <= 0:
         parser.error("--wait-for-subscribers must be >= 0 and --wait-timeout > 0")
+    if args.clock < 0:
+        parser.error("--clock must be > 0 (times a second)")
     try:
         info = bag_info(args.bag)
         topics = args.topics or sorted(info.topics)
@@ -205,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"replay: no subscribers after {args.wait_timeout} s on: {', '.join(short)}",
                       file=sys.stderr)
                 return 1
-        _play(args.bag, publishers, window, args.rate, args.loop, total, counts, stop)
+        clock = _clock_publisher(node, args.qos) if args.clock else None
+        _play(args.bag, publishers, window, args.rate, args.loop, total, counts, stop, clock,
+              args.clock or CLOCK_HZ)
         if args.qos == "reliable" and not stop.requested:
             for publisher in publishers.values():
                 publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
