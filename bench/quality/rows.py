@@ -16,6 +16,7 @@ from pathlib import Path
 import trimesh
 
 from hessianforge_ros import atomic, metrics
+from hessianforge_ros.runtime import available_cores
 from .baselines import run_poisson, run_tsdf
 
 
@@ -148,6 +149,10 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[int, dic
         argv += ["--set", item]
     if not refine:
         argv.append("--no-refine")
+    # rows running at once share the cores: map would take them all for each row (torch threads
+    # and a front-end process), and oversubscribed, 2 rows on 2 cores ran 4x slower
+    share = max(1, available_cores() // max(1, args.jobs))
+    argv += ["--threads", str(share)] + (["--one-process"] if share == 1 else [])
     rc = map_tool.main(argv)
     if rc != 0:
         raise RuntimeError(f"map exited with code {rc}")
