@@ -195,9 +195,8 @@ class MapperNode(Node):
         for name in overrides:
             if not is_ros_parameter(name) and name not in specs:
                 check_setting(name, None)  # raises ConfigError naming the unknown key
-        for name, spec in specs.items():
-            if name in overrides:  # converted (an integer for a float) so that its type fits
-                overrides[name] = Parameter(name, value=check_setting(name, overrides[name].value))
+        for name in specs.keys() & overrides.keys():  # converted (an integer for a float) to fit its type
+            overrides[name] = Parameter(name, value=check_setting(name, overrides[name].value))
         self.declare_parameter("node.profile", "auto", descriptor("node.profile", specs["node.profile"]))
         wanted = self.get_parameter("node.profile").value
         device = overrides["trainer.device"].value if "trainer.device" in overrides else "auto"
