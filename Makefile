@@ -42,7 +42,14 @@ $(STAMP): requirements.txt
 
 venv: $(STAMP)
 
-install/.built: $(STAMP) $(SOURCES)
+# Interface packages the PyPI ROS 2 lacks (tf2_msgs), built into the venv where it cannot import them.
+INTERFACES_STAMP := $(VENV)/.interfaces-$(shell cat requirements-interfaces.txt $$(find interfaces -type f | sort) | sha256sum | cut -c1-16)
+
+$(INTERFACES_STAMP): $(STAMP) requirements-interfaces.txt $(shell find interfaces -type f)
+	source $(VENV)/bin/activate && bash interfaces/install_missing.sh requirements-interfaces.txt build/interfaces
+	touch $(INTERFACES_STAMP)
+
+install/.built: $(STAMP) $(INTERFACES_STAMP) $(SOURCES)
 	source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VENV) && \
 	  colcon --log-base log build --base-paths . --build-base build --install-base install \
 	  --event-handlers console_cohesion- 2>&1 | grep -v -e 'byte-compiling is disabled' -e "doesn't contain any 'local_setup" -e '^$$'

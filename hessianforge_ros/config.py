@@ -15,6 +15,7 @@ Files use the ROS 2 parameter-file layout, so the same YAML feeds the node and t
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -188,8 +189,17 @@ class OdometryConfig:
 @dataclass
 class NodeConfig:
     input_topic: str = _f("points", "PointCloud2 input topic (remappable)")
-    map_frame: str = _f("map", "frame of the mesh, odometry and path")
-    sensor_frame: str = _f("lidar", "child frame of the odometry")
+    map_frame: str = _f("map", "frame of the mesh and path (map -> odom is the identity: no loop closure)")
+    odom_frame: str = _f("odom", "frame of the odometry: the base's at the first scan")
+    base_frame: str = _f("", "the robot's body frame, child of the odometry (empty: the sensor's, "
+                         "each cloud's header.frame_id)")
+    sensor_frame: str = _f("lidar", "frame of clouds whose header names none")
+    base_to_sensor: tuple = _f((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "the sensor's mount on the base when "
+                               "they differ: x y z (m) roll pitch yaw (degrees, about fixed x y z)")
+    publish_tf: bool = _f(True, "publish odom -> base on /tf for every pose, and base -> sensor on "
+                          "/tf_static when they differ")
+    publish_map_to_odom: bool = _f(True, "publish the identity map -> odom on /tf_static (off where "
+                                   "a localiser publishes it)")
     position_covariance: float = _f(0.1, "variance of each position coordinate of ~/odometry (m^2); "
                                     "its twist's from two poses' (m^2/s^2)", min=0.0)
     orientation_covariance: float = _f(0.1, "variance of each rotation angle of ~/odometry (rad^2); "
@@ -262,12 +272,33 @@ def resolve_profile(name: str, cuda: bool) -> str:
     return name
 
 
+def _as_float(key: str, value: Any) -> float:
+    if isinstance(value, str):  # YAML 1.1 reads 1e-5 (no dot) as a string
+        try:
+            value = float(value)
+        except ValueError:
+            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key}: expected a number, got {value!r}")
+    return float(value)
+
+
 def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
     meta, typ = f.metadata, f.type
     if typ == "bool":
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
         return value
+    if typ == "tuple":  # a fixed number of floats (the default's)
+        size = len(f.default)
+        try:
+            values = tuple(_as_float(key, v) for v in value)
+        except (TypeError, ConfigError):
+            values = None
+        if (values is None or len(values) != size or isinstance(value, (str, bytes, dict))
+                or not all(math.isfinite(v) for v in values)):
+            raise ConfigError(f"{key}: expected a list of {size} finite numbers, got {value!r}")
+        return values
     if typ == "str":
         if value is False and meta["choices"] and "off" in meta["choices"]:
             value = "off"  # YAML 1.1 reads an unquoted `off` as false
@@ -280,14 +311,7 @@ def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
     elif typ == "float":
-        if isinstance(value, str):  # YAML 1.1 reads 1e-5 (no dot) as a string
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"{key}: expected a number, got {value!r}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        value = float(value)
+        value = _as_float(key, value)
     lo, hi = meta["min"], meta["max"]
     if lo is not None and (value < lo or (meta["min_exclusive"] and value == lo)):
         raise ConfigError(f"{key}: {value!r} is out of range, must be {'>' if meta['min_exclusive'] else '>='} {lo}"
@@ -367,7 +391,8 @@ def load_config(path: str | Path | None, node_name: str = "mapper",
 
 @dataclass(frozen=True)
 class SettingSpec:
-    """What a setting accepts: its type ("bool", "int", "float", "str"), meaning, bounds (None:
+    """What a setting accepts: its type ("bool", "int", "float", "str", "tuple": a fixed number
+    of floats), meaning, bounds (None:
     open; ``min_exclusive``: the minimum itself is refused) and choices."""
     type: str
     help: str

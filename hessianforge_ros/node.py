@@ -8,16 +8,20 @@ Topics (``~`` is the node name, ``/mapper`` by default):
 
 * subscribes ``node.input_topic`` (default ``points``, relative, so ``-r points:=/x`` works),
   sensor_msgs/PointCloud2, sensor-data QoS (best effort; reliable publishers match it too);
-* publishes ``~/odometry`` (nav_msgs/Odometry, one per scan, frame ``node.map_frame``, child
-  ``node.sensor_frame``; twist from the pose before, covariances from ``node.position_covariance``
-  and ``node.orientation_covariance``), ``~/path`` (nav_msgs/Path of every pose so
-  far) and ``~/mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST markers, one per tile of the
+* publishes ``~/odometry`` (nav_msgs/Odometry, one per scan, frame ``node.odom_frame``, child
+  the base frame: ``node.base_frame``, or the cloud's own; twist from the pose before, covariances
+  from ``node.position_covariance`` and ``node.orientation_covariance``), the same pose as
+  ``odom -> base`` on /tf with the static ``map -> odom`` (identity) and ``base -> sensor``
+  (``node.base_to_sensor``, when they differ) on /tf_static (``tf_output.TfOutput``; frames in
+  ``frames.Frames``), ``~/path`` (nav_msgs/Path of every pose so far, in ``node.map_frame``)
+  and ``~/mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST markers, one per tile of the
   map, ``tiles.MeshTiles``: each update holds only the tiles that changed and DELETEs for those
   gone, a new subscriber gets the whole mesh once). Path and mesh are transient-local.
 
 Services (std_srvs/Trigger): ``~/save_mesh`` writes ``node.output_dir``/mesh.ply (whole map at full
 resolution, refined, written atomically) and answers with its path; ``~/save_map`` writes the
-checkpoint map.pt and poses.txt there (continue later with ``node.map_file``). Both answer
+checkpoint map.pt and poses.txt there (continue later with ``node.map_file``). Files are in the
+map's own frame, the sensor's at the first scan (``frames``). Both answer
 ``success=false`` with the reason when nothing is mapped yet or writing fails.
 
 Every scan is ingested. The scan callback only decodes the cloud and hands it to the front-end
@@ -85,6 +89,7 @@ from .front_end_process import Failure, FrontEndProcess, PoseResult, UpdateResul
 from .mapper import Mapper
 from .node_parameters import descriptor, is_ros_parameter
 from .runtime import available_cores, keep_freed_memory
+from .tf_output import NO_TF, TfOutput
 from .tiles import MeshTiles
 from .workers import MeshWorker, Pacer, Throttle, TrainingWorker
 
@@ -133,8 +138,7 @@ class MapperNode(Node):
         self._subscribers = 0  # to ~/mesh at the latest meshing
         self._meshed_at_steps = -1
         self._last_stamp = None  # builtin_interfaces/Time of the latest pose
-        self._previous_pose = None  # (s, (4,4)) of the pose before, for the twist
-        self._frame_noted = False
+        self._previous_pose = None  # (s, (4,4) T_odom_base) of the pose before, for the twist
         self._closing = False
         self._throttle = Throttle()
         self._scan_lock = threading.Lock()
@@ -143,10 +147,15 @@ class MapperNode(Node):
         self.training = TrainingWorker(self.mapper, self.cfg.trainer.steps_per_scan,
                                        self._on_training_error, self._on_applied)
 
+        try:
+            self.tf = TfOutput(self, ncfg)
+        except ValueError as exc:
+            self.front.close()
+            raise ConfigError(f"node frames: {exc}") from None
         self.path = PathMsg()
-        self.path.header.frame_id = ncfg.map_frame
+        self.path.header.frame_id = ncfg.map_frame  # map -> odom is the identity
         for stamp, pose in self.mapper.poses:  # a restored map keeps its trajectory
-            append_to_path(self.path, pose, stamp)
+            append_to_path(self.path, self.tf.frames.base_pose(pose), stamp)
 
         self.odometry_pub = self.create_publisher(Odometry, "~/odometry", RELIABLE)
         self.path_pub = self.create_publisher(PathMsg, "~/path", LATCHED)
@@ -176,10 +185,12 @@ class MapperNode(Node):
         t = self.cfg.trainer
         self.get_logger().info(
             f"mapping {self.resolve_topic_name(ncfg.input_topic)} -> "
-            f"{self.get_fully_qualified_name()}/{{odometry,path,mesh}} in frame '{ncfg.map_frame}'; "
+            f"{self.get_fully_qualified_name()}/{{odometry,path,mesh}}; odometry in '{ncfg.odom_frame}', "
+            f"mesh and path in '{ncfg.map_frame}'; "
             f"device {self.mapper.device}, profile '{self.profile}' (decoder {self.cfg.decoder.hidden_dim} "
             f"wide, batch {t.batch_size}, {self.cfg.sampling.rays_per_scan} rays a scan; any setting "
             f"can be overridden: mapper --help); files to {self.output_dir}")
+        self.get_logger().info(self.tf.describe())
         self.get_logger().info(
             "a 10 Hz LiDAR sends ~20 MB/s of PointCloud2: run with a transport that carries it "
             "(the project's params/fastdds.xml: shared memory for large messages; a stock DDS "
@@ -218,6 +229,8 @@ class MapperNode(Node):
                 checked[p.name] = check_setting(p.name, p.value)
             except ConfigError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
+            if p.name == "node.publish_tf" and checked[p.name] and not self.tf.available:
+                return SetParametersResult(successful=False, reason=NO_TF)
         for key, value in checked.items():
             section, _, name = key.partition(".")
             setattr(getattr(self.cfg, section), name, value)
@@ -272,12 +285,22 @@ class MapperNode(Node):
                 self.warn("malformed", f"malformed PointCloud2 skipped ({self.malformed} "
                                        f"malformed so far): {reason}")
                 return
-            if not self._frame_noted:
-                self._frame_noted = True
+            first = not self.tf.sensor_known
+            try:
+                mismatch = self.tf.sensor_seen(cloud.frame_id)
+            except ValueError as exc:
+                self.malformed += 1
+                self.warn("malformed", f"PointCloud2 skipped ({self.malformed} malformed so far): {exc}")
+                return
+            if mismatch:
+                self.warn("frame", mismatch)
+            if first:
+                f = self.tf.frames
                 self.get_logger().info(
-                    f"first scan: {len(cloud.xyz)} points in frame '{cloud.frame_id}', per-point "
+                    f"first scan: {len(cloud.xyz)} points in frame '{f.sensor}', per-point "
                     f"times {'present' if cloud.times is not None else 'absent (no deskewing)'}; "
-                    f"poses are published as '{self.cfg.node.map_frame}' -> '{self.cfg.node.sensor_frame}'")
+                    f"poses are published as '{f.odom}' -> '{f.base}'"
+                    + (f", the sensor mounted at {list(self.cfg.node.base_to_sensor)} on it" if f.has_mount else ""))
             in_flight = self.front.in_flight
             if in_flight >= self.cfg.node.max_in_flight:
                 self.dropped += 1
@@ -337,18 +360,21 @@ class MapperNode(Node):
         # copied exactly rather than through float seconds.
         stamp = header if header is not None and result.pose_time == stamp_s else seconds_to_time(result.pose_time)
         self._last_stamp = stamp
+        frames = self.tf.frames
+        base = frames.base_pose(result.pose)
         variances = [ncfg.position_covariance] * 3 + [ncfg.orientation_covariance] * 3
         linear = angular = twist_variances = None
         if self._previous_pose is not None and result.pose_time > self._previous_pose[0]:
             seconds = result.pose_time - self._previous_pose[0]
-            linear, angular = body_velocity(self._previous_pose[1], result.pose, seconds)
+            linear, angular = body_velocity(self._previous_pose[1], base, seconds)
             twist_variances = [2.0 * v / seconds**2 for v in variances]  # a difference of two poses
-        self._previous_pose = (result.pose_time, result.pose)
-        odometry = matrix_to_odometry(result.pose, result.pose_time, ncfg.map_frame, ncfg.sensor_frame,
+        self._previous_pose = (result.pose_time, base)
+        odometry = matrix_to_odometry(base, result.pose_time, frames.odom, frames.base,
                                       linear, angular, variances, twist_variances)
         odometry.header.stamp = stamp
         self.odometry_pub.publish(odometry)
-        append_to_path(self.path, result.pose, result.pose_time)
+        self.tf.publish_pose(base, stamp)
+        append_to_path(self.path, base, result.pose_time)
         self.path.poses[-1].header.stamp = stamp
         self.path.header.stamp = stamp
         self.path_pub.publish(self.path)
@@ -372,7 +398,7 @@ class MapperNode(Node):
         if steps != self._meshed_at_steps:
             mesh = self.mapper.local_mesh(resolution=self.cfg.node.mesh_resolution)
             changed, removed = self.tiles.update(mesh.vertices, mesh.faces)
-            self._heights = height_range(mesh.vertices)
+            self._heights = height_range(self.tf.frames.to_odom(mesh.vertices))
             self.mesh_size = (len(mesh.vertices), len(mesh.faces))
             self._meshed_at_steps = steps
         if whole:
@@ -380,6 +406,8 @@ class MapperNode(Node):
         if not changed and not removed:
             return
         stamp = time_to_seconds(self._last_stamp) if self._last_stamp is not None else 0.0
+        to_odom = self.tf.frames.to_odom  # the map's frame is the sensor's at the first scan
+        changed = {tile: (to_odom(vertices), faces) for tile, (vertices, faces) in changed.items()}
         self.mesh_pub.publish(tiles_to_markers(changed, removed, self.cfg.node.map_frame, stamp,
                                                self._heights))
 

@@ -15,12 +15,13 @@ ROS_OWN_PREFIXES = ("qos_overrides.",)
 # settings that act at once when set at run time (the rest are read at start and read-only)
 LIVE_SETTINGS = frozenset({
     "node.mesh_period", "node.mesh_resolution", "node.min_share", "node.shutdown_timeout",
-    "node.save_on_shutdown", "node.position_covariance", "node.orientation_covariance",
+    "node.save_on_shutdown", "node.position_covariance", "node.orientation_covariance", "node.publish_tf",
     "trainer.steps_per_scan", "trainer.final_steps", "refine.enabled", "refine.iterations",
     "refine.step", "refine.gate_scale", "refine.tolerance", "refine.feature_preserving",
     "refine.feature_angle"})
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
-          "float": ParameterType.PARAMETER_DOUBLE, "str": ParameterType.PARAMETER_STRING}
+          "float": ParameterType.PARAMETER_DOUBLE, "str": ParameterType.PARAMETER_STRING,
+          "tuple": ParameterType.PARAMETER_DOUBLE_ARRAY}
 
 
 def descriptor(key: str, spec: SettingSpec) -> ParameterDescriptor:

@@ -1,9 +1,12 @@
 """Launch the mapper node (and, with ``rviz:=true``, RViz with the package's view).
 
     ros2 launch hessianforge_ros mapper.launch.py points:=/velodyne_points \
-        [params_file:=my.yaml] [use_sim_time:=true] [rviz:=true] [shutdown_timeout:=15]
+        [params_file:=my.yaml] [base_frame:=base_link] [use_sim_time:=true] [rviz:=true] \
+        [shutdown_timeout:=15]
 
-Without ``params_file`` the node picks the settings of its device (``node.profile: auto``). The
+Without ``params_file`` the node picks the settings of its device (``node.profile: auto``).
+``base_frame`` names the robot's body frame (the child of ``odom`` on TF; the sensor's mount on it
+is ``node.base_to_sensor`` in the params file); empty, the params file's, or the sensor's. The
 launch sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to the package's ``params/fastdds.xml`` (shared
 memory sized for 2 MB clouds at 10 Hz) unless the environment names one already; the sensor driver
 should run with the same profile. On shutdown launch sends SIGINT and escalates to SIGTERM after
@@ -28,8 +31,11 @@ def _mapper(context):
     shutdown_timeout = float(LaunchConfiguration("shutdown_timeout").perform(context))
     params_file = LaunchConfiguration("params_file").perform(context)
     use_sim_time = LaunchConfiguration("use_sim_time").perform(context).lower() in ("true", "1")
-    parameters = ([params_file] if params_file else []) + [
-        {"use_sim_time": use_sim_time, "node.shutdown_timeout": shutdown_timeout}]
+    base_frame = LaunchConfiguration("base_frame").perform(context)
+    overrides = {"use_sim_time": use_sim_time, "node.shutdown_timeout": shutdown_timeout}
+    if base_frame:
+        overrides["node.base_frame"] = base_frame
+    parameters = ([params_file] if params_file else []) + [overrides]
     return [Node(package=PACKAGE, executable="mapper", name="mapper", output="screen",
                  parameters=parameters, remappings=[("points", LaunchConfiguration("points"))],
                  sigterm_timeout=str(shutdown_timeout + SAVE_MARGIN_S), sigkill_timeout="10.0")]
@@ -42,6 +48,8 @@ def generate_launch_description():
                               description="the LiDAR's PointCloud2 topic"),
         DeclareLaunchArgument("params_file", default_value="",
                               description="ROS 2 params YAML (empty: the device's profile)"),
+        DeclareLaunchArgument("base_frame", default_value="",
+                              description="the robot's body frame (empty: the params file's, else the sensor's)"),
         DeclareLaunchArgument("use_sim_time", default_value="false",
                               description="follow /clock (a replayed bag)"),
         DeclareLaunchArgument("shutdown_timeout", default_value="15.0",

@@ -130,6 +130,31 @@ def matrix_to_pose_stamped(transform, stamp: float, frame_id: str):
     return msg
 
 
+def matrix_to_transform(transform, stamp: float, frame_id: str, child_frame_id: str):
+    """(4, 4) T_frame_child -> rclpy ``geometry_msgs.msg.TransformStamped`` (a TF edge from
+    ``frame_id`` to ``child_frame_id``), stamp in seconds."""
+    from geometry_msgs.msg import Quaternion, TransformStamped, Vector3
+
+    pose = matrix_to_pose(transform)
+    msg = TransformStamped(child_frame_id=child_frame_id)
+    msg.header.stamp = seconds_to_time(stamp)
+    msg.header.frame_id = frame_id
+    p, o = pose.position, pose.orientation
+    msg.transform.translation = Vector3(x=p.x, y=p.y, z=p.z)
+    msg.transform.rotation = Quaternion(x=o.x, y=o.y, z=o.z, w=o.w)
+    return msg
+
+
+def transform_to_matrix(msg) -> np.ndarray:
+    """``geometry_msgs`` TransformStamped or Transform -> (4, 4) float64 T_parent_child."""
+    t = getattr(msg, "transform", msg)
+    q, v = t.rotation, t.translation
+    transform = np.eye(4)
+    transform[:3, :3] = quaternion_to_matrix([q.x, q.y, q.z, q.w])
+    transform[:3, 3] = [v.x, v.y, v.z]
+    return transform
+
+
 def rotation_vector(rotation) -> np.ndarray:
     """(3, 3) rotation matrix -> (3,) axis times angle (rad), angle in [0, pi]."""
     r = np.asarray(rotation, dtype=np.float64)

@@ -56,12 +56,21 @@ def test_yaml_quirks_are_read_as_meant(tmp_path):
     ("refine: {enabled: 1}", "refine.enabled: expected true or false"),
     ("trainer: {learning_rate: fast}", "trainer.learning_rate: expected a number, got 'fast'"),
     ("sampling: {min_range: 70.0}", "sampling.min_range (70.0) must be below sampling.max_range"),
+    ("node: {base_to_sensor: [0, 0, 1]}", "node.base_to_sensor: expected a list of 6 finite numbers"),
+    ("node: {base_to_sensor: [0, 0, 1, 0, 0, .nan]}", "node.base_to_sensor: expected a list of 6 finite"),
+    ("node: {base_to_sensor: base_link}", "node.base_to_sensor: expected a list of 6 finite numbers"),
 ])
 def test_bad_values_fail_naming_the_key_and_what_is_allowed(tmp_path, body, message):
     path = write(tmp_path, "/**:\n  ros__parameters:\n    " + body + "\n")
     with pytest.raises(ConfigError) as err:
         load_config(path)
     assert message in str(err.value) and str(path) in str(err.value)
+
+
+def test_a_list_setting_takes_integers_as_the_floats_they_mean(tmp_path):
+    cfg = load_config(write(tmp_path, "/**:\n  ros__parameters:\n    node.base_to_sensor: [0, 0, 1, 0, 0.5, 90]\n"))
+    assert cfg.node.base_to_sensor == (0.0, 0.0, 1.0, 0.0, 0.5, 90.0)
+    assert all(isinstance(v, float) for v in cfg.node.base_to_sensor)
 
 
 def test_files_without_parameters_for_this_node_are_rejected(tmp_path):

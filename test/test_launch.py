@@ -14,7 +14,7 @@ from hessianforge_ros.tools.mapper import NODE_NAME
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / "launch" / "mapper.launch.py"
 RVIZ = ROOT / "rviz" / "mapper.rviz"
-ARGUMENTS = {"points", "params_file", "use_sim_time", "shutdown_timeout", "rviz"}
+ARGUMENTS = {"points", "params_file", "base_frame", "use_sim_time", "shutdown_timeout", "rviz"}
 
 
 def _declared(tree: ast.AST) -> set[str]:

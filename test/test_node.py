@@ -307,11 +307,14 @@ def test_parameters_carry_their_description_and_range_and_the_live_ones_can_be_s
     with MapperRun(prefix, tmp_path, monkeypatch, {**SMALL_SETTINGS, "node.mesh_period": 3}) as run:
         describe = run.node.create_client(DescribeParameters, "/mapper/describe_parameters")
         run.spin_until(describe.service_is_ready, 90.0, "the parameter services")
-        names = ["node.mesh_period", "octree.leaf_size", "trainer.steps_per_scan", "octree.levels"]
+        names = ["node.mesh_period", "octree.leaf_size", "trainer.steps_per_scan", "octree.levels",
+                 "node.base_to_sensor", "node.publish_tf"]
         future = describe.call_async(DescribeParameters.Request(names=names))
         run.spin_until(future.done, 30.0, "the descriptors")
         found = {d.name: d for d in future.result().descriptors}
-        period, leaf, steps, levels = (found[n] for n in names)
+        period, leaf, steps, levels, mount, publish_tf = (found[n] for n in names)
+        assert mount.type == ParameterType.PARAMETER_DOUBLE_ARRAY and mount.read_only
+        assert publish_tf.type == ParameterType.PARAMETER_BOOL and not publish_tf.read_only
         assert period.type == ParameterType.PARAMETER_DOUBLE and not period.read_only
         assert "mesh publications" in period.description
         assert period.floating_point_range[0].from_value == 0.0
@@ -361,24 +364,34 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     from visualization_msgs.msg import MarkerArray
 
     from hessianforge_ros.metrics import EvalConfig, evaluate_mesh, load_mesh
+    from tf2_msgs.msg import TFMessage
+
+    from hessianforge_ros.frames import mount_matrix
     from msg_adapters.point_cloud2 import to_point_cloud2
-    from msg_adapters.poses import pose_to_matrix
+    from msg_adapters.poses import pose_to_matrix, transform_to_matrix
 
     mesh, trajectory, lidar = _street()
     scans = _scans(mesh, trajectory, lidar)
     out_dir = tmp_path / "out"
-    # more final steps than the test waits for: the second signal has to cut them short
-    settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 10**6}
+    # more final steps than the test waits for: the second signal has to cut them short; the
+    # sensor mounted on a base, turned a quarter turn
+    mount = [0.4, 0.0, 1.2, 0.0, 0.0, 90.0]
+    settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 10**6,
+                "node.base_frame": "base_link", "node.base_to_sensor": mount}
+    base_to_sensor = mount_matrix(mount)
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
         node = run.node
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         publisher = node.create_publisher(PointCloud2, "/sim/points", reliable)
-        odometry, meshes = [], []
+        odometry, meshes, tf, tf_static = [], [], [], []
         node.create_subscription(Odometry, "/mapper/odometry", odometry.append,
                                  QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
         node.create_subscription(MarkerArray, "/mapper/mesh", meshes.append, latched)
+        node.create_subscription(TFMessage, "/tf", tf.append,
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        node.create_subscription(TFMessage, "/tf_static", tf_static.append, latched)
         run.spin_until(lambda: publisher.get_subscription_count() > 0
                        and len(node.get_publishers_info_by_topic("/mapper/odometry")) > 0,
                        90.0, "the mapper to subscribe")
@@ -432,11 +445,25 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         # KISS-ICP deskews to the end of the sweep: the pose is stamped with that time
         end_of_sweep = 101.1 + float(scans[-1][0].times.max())
         assert abs(last.header.stamp.sec + last.header.stamp.nanosec * 1e-9 - end_of_sweep) < 1e-6
-        assert last.header.frame_id == "map" and last.child_frame_id == "lidar"
-        # odometry frame = the first scan's end-of-sweep pose; the last pose is also end-of-sweep
+        assert last.header.frame_id == "odom" and last.child_frame_id == "base_link"
+        # the map's frame = the first scan's end-of-sweep sensor pose; the last pose is also
+        # end-of-sweep; odometry gives the base's
         sweep_end = [trajectory.pose(k / lidar.rate + float(scans[k][0].times.max())) for k in (0, SCANS - 1)]
         truth = np.linalg.inv(sweep_end[0]) @ sweep_end[1]
-        estimate = pose_to_matrix(last)
+        base_in_odom = pose_to_matrix(last)
+        estimate = np.linalg.inv(base_to_sensor) @ base_in_odom @ base_to_sensor
+
+        # TF, received by this (second) process: odom -> base_link for every pose, the same as
+        # the odometry; map -> odom (identity) and base_link -> lidar (the mount) latched
+        run.spin_until(lambda: len(tf) >= SCANS, 30.0, lambda: f"/tf for every pose ({len(tf)} so far)")
+        edges = [t for message in tf for t in message.transforms]
+        assert {(t.header.frame_id, t.child_frame_id) for t in edges} == {("odom", "base_link")}
+        assert edges[-1].header.stamp == last.header.stamp
+        np.testing.assert_allclose(transform_to_matrix(edges[-1]), base_in_odom, atol=1e-9)
+        run.spin_until(lambda: tf_static and len(tf_static[-1].transforms) == 2, 30.0, "/tf_static")
+        static = {(t.header.frame_id, t.child_frame_id): transform_to_matrix(t) for t in tf_static[-1].transforms}
+        np.testing.assert_allclose(static[("map", "odom")], np.eye(4), atol=1e-12)
+        np.testing.assert_allclose(static[("base_link", "lidar")], base_to_sensor, atol=1e-9)
         assert np.linalg.norm(truth[:3, 3]) > 4.0
         assert np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) < 0.5, (estimate, truth)
         # the twist from consecutive poses is the street's speed; covariances from the settings
@@ -447,8 +474,18 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         assert min(np.diag(np.reshape(last.twist.covariance, (6, 6)))) > 0
 
         run.spin_until(lambda: has_triangles(meshes), 60.0, "a mesh MarkerArray with triangles")
+        # the markers are in map (= odom): on the street once it is placed there
+        from scipy.spatial import cKDTree
 
-        # save_mesh: the full map, checked against the street in the odometry frame (the first
+        street_in_odom = mesh.copy()
+        street_in_odom.apply_transform(base_to_sensor @ np.linalg.inv(sweep_end[0]))
+        marker_points = np.array([[p.x, p.y, p.z] for array in meshes for m in array.markers
+                                  if m.header.frame_id == "map" for p in m.points])
+        assert len(marker_points) > 100
+        distances, _ = cKDTree(street_in_odom.sample(100_000)).query(marker_points)
+        assert np.median(distances) < 0.2, np.median(distances)
+
+        # save_mesh: the full map, checked against the street in the map's own frame (the first
         # scan's sensor frame).
         answer = run.call(node.create_client(Trigger, "/mapper/save_mesh"))
         assert answer.success, answer.message

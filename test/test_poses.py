@@ -5,9 +5,9 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 
 from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, matrix_to_pose,
-                                matrix_to_pose_stamped, matrix_to_quaternion, pose_to_matrix,
-                                quaternion_to_matrix, rotation_vector, seconds_to_time,
-                                time_to_seconds)
+                                matrix_to_pose_stamped, matrix_to_quaternion, matrix_to_transform,
+                                pose_to_matrix, quaternion_to_matrix, rotation_vector,
+                                seconds_to_time, time_to_seconds, transform_to_matrix)
 
 
 def random_rotations(rng, n):
@@ -86,6 +86,17 @@ def test_odometry_fields():
     assert [twist.linear.x, twist.linear.y, twist.linear.z, twist.angular.z] == [0, 0, 0, 0]
     moving = matrix_to_odometry(t, 0.0, "odom", "base_link", linear=[1, 2, 3], angular=[0, 0, 0.5])
     assert (moving.twist.twist.linear.y, moving.twist.twist.angular.z) == (2.0, 0.5)
+
+
+def test_transform_stamped_round_trips_and_names_its_frames():
+    rng = np.random.default_rng(5)
+    for rotation in random_rotations(rng, 20):
+        t = random_pose(rng, rotation)
+        msg = matrix_to_transform(t, 12.25, "odom", "base_link")
+        assert (msg.header.frame_id, msg.child_frame_id) == ("odom", "base_link")
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 250_000_000)
+        np.testing.assert_allclose(transform_to_matrix(msg), t, atol=1e-9)
+        np.testing.assert_allclose(transform_to_matrix(msg.transform), t, atol=1e-9)
 
 
 def test_odometry_covariances_fill_the_diagonals():

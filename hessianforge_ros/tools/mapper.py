@@ -31,8 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=(
             "ROS usage:\n"
             f"  {ROS_USAGE}\n\n"
-            "Topics: subscribes points (PointCloud2, remappable); publishes ~/odometry, ~/path,\n"
-            "~/mesh (MarkerArray, while subscribed). Services (std_srvs/Trigger): ~/save_mesh ->\n"
+            "Topics: subscribes points (PointCloud2, remappable); publishes ~/odometry (odom ->\n"
+            "base), /tf (odom -> base), /tf_static (map -> odom, base -> sensor), ~/path and ~/mesh\n"
+            "(MarkerArray, while subscribed) in map. Services (std_srvs/Trigger): ~/save_mesh ->\n"
             "OUTPUT_DIR/mesh.ply, ~/save_map -> OUTPUT_DIR/map.pt and poses.txt. SIGINT/SIGTERM save\n"
             "mesh.ply and poses.txt (node.save_on_shutdown) and exit 0.\n\n"
             "Parameters (name = default  # meaning):\n" + describe()))
