@@ -168,7 +168,8 @@ def _play(bag: Path, publishers: dict, window: tuple[int | None, int | None], ra
                 due = wall0 + (timestamp - bag0) * 1e-9 / rate
                 while clock is not None and not stop.requested and time.monotonic() + 1.0 / clock_hz < due:
                     stop.sleep_until(time.monotonic() + 1.0 / clock_hz)
-                    clock(bag0 + round((time.monotonic() - wall0) * rate * 1e9))
+                    # never past the next message's time (a sleep may overrun): /clock never goes back
+                    clock(min(timestamp, bag0 + round((time.monotonic() - wall0) * rate * 1e9)))
                 stop.sleep_until(due)
                 if stop.requested:
                     return
