@@ -340,13 +340,17 @@ def config_from_flat(values: Mapping[str, Any]) -> MapperConfig:
     return MapperConfig(**{name: cls(**chosen[name]) for name, cls in sections.items()})
 
 
-def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": 1}, "c.d": 2}`` -> ``{"a.b": 1, "c.d": 2}``."""
+def flatten(tree: Mapping[str, Any], prefix: str = "", _within: tuple = ()) -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c.d": 2}`` -> ``{"a.b": 1, "c.d": 2}``; a mapping that contains itself
+    (a YAML alias) raises ConfigError."""
     out: dict[str, Any] = {}
+    within = (*_within, id(tree))
     for key, value in tree.items():
         name = f"{prefix}{key}"
         if isinstance(value, Mapping):
-            out.update(flatten(value, name + "."))
+            if id(value) in within:
+                raise ConfigError(f"{name}: the mapping contains itself (a YAML alias of its parent)")
+            out.update(flatten(value, name + ".", within))
         else:
             out[name] = value
     return out
@@ -365,7 +369,7 @@ def load_config(path: str | Path | None, node_name: str = "mapper",
         path = Path(path)
         try:
             doc = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as exc:
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
             raise ConfigError(f"{path}: cannot read params file: {exc}") from exc
         if not isinstance(doc, Mapping):
             raise ConfigError(f"{path}: expected a mapping of node names to ros__parameters")
@@ -378,7 +382,10 @@ def load_config(path: str | Path | None, node_name: str = "mapper",
                 params = body["ros__parameters"] or {}
                 if not isinstance(params, Mapping):
                     raise ConfigError(f"{path}: {entry}.ros__parameters must be a mapping")
-                values.update(flatten(params))
+                try:
+                    values.update(flatten(params))
+                except ConfigError as exc:
+                    raise ConfigError(f"{path}: {exc}") from None
         others = [k for k in doc if k not in known]
         if others and not any(k in doc for k in known):
             raise ConfigError(f"{path}: no entry for node {node_name!r} or '/**' (found {others})")

@@ -53,7 +53,8 @@ the front end are ingested, up to ``trainer.final_steps`` steps over the whole m
 field (on every core; progress logged every ``node.status_period``; they end in time for the save,
 whose length is estimated by meshing a sample of the map), then (with ``node.save_on_shutdown``
 and something mapped) mesh.ply and poses.txt are written once and the process exits with status 0. A second
-signal cuts the final steps short (the save still happens); one during the save aborts it. Exit
+signal cuts the final steps short; at any other time of the closing it is held back, so the save
+always happens (only SIGKILL stops it; files are written atomically: the old ones stay whole). Exit
 status 1 means a runtime failure (unreadable ``node.map_file``, the final save failed), 2 a bad
 setting or argument.
 """
@@ -140,6 +141,8 @@ class MapperNode(Node):
         self._last_stamp = None  # builtin_interfaces/Time of the latest pose
         self._previous_pose = None  # (s, (4,4) T_odom_base) of the pose before, for the twist
         self._closing = False
+        self._in_final_steps = False
+        self.signals_held = 0  # stop signals while closing outside the final steps
         self._throttle = Throttle()
         self._scan_lock = threading.Lock()
         self._save_lock = threading.Lock()
@@ -487,6 +490,7 @@ class MapperNode(Node):
                 done = i + 1  # consolidate has taken step i when it asks for the next
 
         try:
+            self._in_final_steps = True  # a second stop signal ends them (KeyboardInterrupt)
             losses = self.mapper.consolidate(progress=logged, deadline=deadline)
             log.info(f"final steps: {done}/{steps} in {time.monotonic() - started:.1f} s, "
                      f"loss {losses.get('total', float('nan')):.4f}")
@@ -495,6 +499,13 @@ class MapperNode(Node):
         except Exception as exc:
             log.error(f"final steps failed after {done}/{steps} ({type(exc).__name__}: {exc}): "
                       "saving the field as it is")
+        finally:
+            self._in_final_steps = False
+
+    def holds_signals(self) -> bool:
+        """Whether a stop signal now is held back (counted, not raised): while closing, except
+        during the final steps, which it cuts short."""
+        return self._closing and not self._in_final_steps
 
     def close(self) -> int:
         """Stop taking scans, ingest those in flight, settle the field and save it within
@@ -531,4 +542,8 @@ class MapperNode(Node):
         except Exception as exc:
             self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")
             return 1
+        finally:
+            if self.signals_held:
+                self.get_logger().warning(f"{self.signals_held} stop signal(s) held back while "
+                                          "closing: the map was saved first")
         return 0

@@ -37,8 +37,9 @@ Relative times may be negative (drivers that stamp the end of the scan).
 
 Invalid points
 --------------
-A point is dropped when any of x, y, z is NaN or +-Inf, or (with ``drop_zero``, the default) when
-x = y = z = 0 exactly, which organised drivers (Ouster, ...) write for beams without a return.
+A point is dropped when any of x, y, z is NaN or +-Inf, when its per-point time is, or (with
+``drop_zero``, the default) when x = y = z = 0 exactly, which organised drivers (Ouster, ...)
+write for beams without a return.
 """
 from __future__ import annotations
 
@@ -178,6 +179,8 @@ def read_cloud(msg, drop_zero: bool = True) -> Cloud:
     valid = np.isfinite(xyz).all(axis=1)
     if drop_zero:
         valid &= xyz.any(axis=1)
+    if time_name is not None and table[time_name][1] in FLOAT_TYPES:
+        valid &= np.isfinite(points[time_name])
     kept = int(np.count_nonzero(valid))
     if kept == 0:
         raise CloudError(f"no valid point among {points.size} (all NaN/Inf or zero)")

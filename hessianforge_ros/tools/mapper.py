@@ -55,11 +55,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.parse_args(own_args)  # --help prints and exits 0 here, before ROS starts
 
     stop = threading.Event()
+    node = None
 
     def on_signal(signum, frame):
-        if stop.is_set():  # a second signal: give up the final steps, or the save
+        if not stop.is_set():
+            stop.set()
+        elif node is not None and node.holds_signals():  # closing: the save comes first
+            node.signals_held += 1
+        else:  # a second signal: give up the final steps (or a start-up)
             raise KeyboardInterrupt
-        stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
@@ -81,7 +85,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{NODE_NAME}: cannot start ROS: {exc}", file=sys.stderr)
         return 1
     logger = rclpy.logging.get_logger(NODE_NAME)
-    node = None
     try:
         try:
             node = MapperNode()
