@@ -1,6 +1,8 @@
 """Atomic file output: write to a temporary name in the target folder, then rename into place.
 
 A reader (or a crash) never sees a half-written file: either the old file or the complete new one.
+A failed write (a full or read-only disk) leaves the old file as it was and raises the OSError that
+says why.
 """
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ def atomic_path(path: str | Path):
     os.close(fd)
     try:
         yield Path(tmp)
+        with open(tmp, "rb") as written:  # on disk before it takes the old file's place
+            os.fsync(written.fileno())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -34,8 +38,40 @@ def write_text(path: str | Path, text: str) -> None:
     write_bytes(path, text.encode())
 
 
+class _Recording:
+    """A binary file that remembers the OSError of a failed write (a writer that wraps it in an
+    error of its own, as torch.save does, loses the reason)."""
+
+    def __init__(self, handle):
+        self.handle, self.error = handle, None
+
+    def write(self, data) -> int:
+        try:
+            return self.handle.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self.handle.flush()
+
+
+def write_with(path: str | Path, write) -> None:
+    """Atomically write ``path`` by calling ``write(file)`` with a binary file object; a failed
+    write raises its OSError (ENOSPC, EROFS, ...), whatever ``write`` made of it."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+        recording = _Recording(handle)
+        try:
+            write(recording)
+            handle.flush()
+        except Exception:
+            error = recording.error
+            if error is not None:  # the reason, naming the file the caller asked for
+                raise OSError(error.errno, error.strerror, str(path)) from None
+            raise
+
+
 def export_mesh(mesh, path: str | Path) -> None:
     """Save a trimesh mesh atomically; the format follows the file extension (.ply, .obj, ...)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        mesh.export(tmp, file_type=path.suffix.lstrip(".") or "ply")
+    write_with(path, lambda handle: mesh.export(handle, file_type=path.suffix.lstrip(".") or "ply"))

@@ -248,29 +248,42 @@ class Mapper:
             state = {"config": to_flat(self.cfg), "field": self.trainer.field.state(),
                      "trainer": self.trainer.state(), "ingest": _tensors(self.front.state()),
                      "poses": [(s, p.tolist()) for s, p in self.poses]}
-        with atomic.atomic_path(path) as tmp:
-            torch.save(state, tmp)
+        atomic.write_with(path, lambda handle: torch.save(state, handle))
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, cfg: MapperConfig | None = None,
                         use_odometry: bool = True, front=None) -> "Mapper":
         """Continue from a checkpoint. Octree and decoder sizes come from the checkpoint; odometry
         restarts at the last saved pose (the robot is assumed to resume where mapping stopped).
-        ``front`` as for ``Mapper``."""
+        ``front`` as for ``Mapper``. A file that is not such a map raises ValueError naming it."""
         try:
             # tensors and plain data only: a map file from elsewhere cannot run code here
             # (numpy arrays, as maps saved before their hit map was stored as tensors hold, are
             # plain data too)
             with torch.serialization.safe_globals(_NUMPY_ARRAYS):
                 state = torch.load(path, map_location="cpu", weights_only=True)
-            saved = config_from_flat(state["config"])
         except pickle.UnpicklingError as exc:
             found = [line.strip() for line in str(exc).splitlines() if "Unsupported global" in line]
+            if not found:  # not a pickle at all
+                raise ValueError(f"{path}: not a readable hessianforge_ros checkpoint "
+                                 f"({str(exc).splitlines()[0][:200]})") from None
             raise ValueError(f"{path}: refused: it holds more than tensors and plain data (a file "
                              f"that could run code when loaded), so it is no map this package "
-                             f"wrote" + (f" ({found[0][:200]})" if found else "")) from None
-        except (OSError, RuntimeError, KeyError, EOFError, TypeError) as exc:
+                             f"wrote ({found[0][:200]})") from None
+        except (OSError, RuntimeError, EOFError) as exc:
             raise ValueError(f"{path}: not a readable hessianforge_ros checkpoint ({exc})") from exc
+        try:
+            return cls._restore(state, cfg, use_odometry, front)
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise ValueError(f"{path}: not a map this package can continue "
+                             f"({type(exc).__name__}: {exc})") from exc
+
+    @classmethod
+    def _restore(cls, state: dict, cfg: MapperConfig | None, use_odometry: bool, front) -> "Mapper":
+        saved = config_from_flat(state["config"])
+        poses = [(float(s), np.array(p, dtype=np.float64)) for s, p in state["poses"]]
+        if any(p.shape != (4, 4) or not np.isfinite(p).all() for _, p in poses):
+            raise ValueError("a saved pose is not a finite 4 x 4 matrix")
         cfg = cfg or saved
         cfg.octree, cfg.decoder = saved.octree, saved.decoder
         field = NeuralSDF.from_state(state["field"], pick_device(cfg.trainer.device))
@@ -283,7 +296,7 @@ class Mapper:
         # maps saved before ingestion had a state of its own kept the hit map with the trainer's
         ingest = state.get("ingest") or {"hit_map": (trainer_state or {}).get("hit_map")}
         mapper.front.load_state(_arrays(ingest))
-        mapper.poses = [(s, np.array(p)) for s, p in state["poses"]]
+        mapper.poses = poses
         if mapper.poses:
             mapper.front.resume_at(mapper.poses[-1][1])
         return mapper

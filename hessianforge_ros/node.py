@@ -536,14 +536,14 @@ class MapperNode(Node):
         torch.set_num_threads(available_cores())
         save_s = SAVE_MARGIN * self.mapper.mesh_seconds()
         self.final_steps(deadline - save_s, save_s)
-        try:
-            self.save_mesh()
-            self.save_poses()
-        except Exception as exc:
-            self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")
-            return 1
-        finally:
-            if self.signals_held:
-                self.get_logger().warning(f"{self.signals_held} stop signal(s) held back while "
-                                          "closing: the map was saved first")
-        return 0
+        failed = 0
+        for save in (self.save_mesh, self.save_poses):  # each file on its own: one failing keeps the other
+            try:
+                save()
+            except Exception as exc:
+                failed += 1
+                self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")
+        if self.signals_held:
+            self.get_logger().warning(f"{self.signals_held} stop signal(s) held back while closing: "
+                                      "the save came first")
+        return 1 if failed else 0

@@ -111,7 +111,7 @@ class Odometry:
         Returns: pose (4,4) T_world_lidar; the deskewed finite points (M,3) in the sensor frame at
         the pose's time (KISS-ICP applies its range limits to the registration only); and that time
         (s, relative to the stamp): the end of the sweep, max(times), when deskewing, else 0.
-        Raises ValueError for a scan without a finite point.
+        Raises ValueError for a scan without a finite point, or without one within ``max_range``.
         """
         pts = np.ascontiguousarray(points, dtype=np.float64)
         finite = np.isfinite(pts).all(axis=1)
@@ -125,5 +125,10 @@ class Odometry:
             reference = float(t.max())
         else:
             frame, reference = pts, 0.0
-        self.icp.register_frame(frame[first_per_cube(frame, self.cube)], np.array([], dtype=np.float64))
+        # KISS-ICP uses nothing beyond its range; far points (a driver's 1e38) would not even fit
+        # the cube keys
+        near = frame[np.einsum("ij,ij->i", frame, frame) <= self.cfg.max_range ** 2]
+        if len(near) == 0:
+            raise ValueError(f"the scan has no point within odometry.max_range ({self.cfg.max_range} m)")
+        self.icp.register_frame(near[first_per_cube(near, self.cube)], np.array([], dtype=np.float64))
         return self.icp.last_pose.copy(), frame, reference

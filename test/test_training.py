@@ -207,6 +207,33 @@ def test_a_map_file_holds_only_tensors_and_data_and_one_that_would_run_code_is_r
     assert not marker.exists()
 
 
+def test_a_damaged_or_foreign_map_file_is_refused_naming_it(tmp_path):
+    mapper = Mapper(small_config(**{"sampling.rays_per_scan": 300}), use_odometry=False)
+    origin = TRAJECTORY[0]
+    noisy, _ = scenes.scan(origin, noise=0.01, rng=np.random.default_rng(0), max_range=8.0)
+    mapper.record_pose(0.0, np.eye(4))
+    mapper.ingest(noisy, origin)
+    mapper.save_checkpoint(tmp_path / "map.pt")
+    good = (tmp_path / "map.pt").read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 3])
+    (tmp_path / "noise.pt").write_bytes(np.random.default_rng(1).bytes(4096))
+    for name in ("truncated.pt", "noise.pt", "absent.pt"):
+        with pytest.raises(ValueError, match=f"{name}: not a readable hessianforge_ros checkpoint"):
+            Mapper.from_checkpoint(tmp_path / name, use_odometry=False)
+
+    def damaged(edit):
+        state = torch.load(tmp_path / "map.pt", weights_only=True)
+        edit(state)
+        torch.save(state, tmp_path / "damaged.pt")
+        with pytest.raises(ValueError, match="damaged.pt: not a map this package can continue") as err:
+            Mapper.from_checkpoint(tmp_path / "damaged.pt", use_odometry=False)
+        return str(err.value)
+
+    assert "'field'" in damaged(lambda state: state.pop("field"))
+    assert "4 x 4" in damaged(lambda state: state.update(poses=[(0.0, [[1.0, 2.0]])]))
+    assert "octree.leaf_size" in damaged(lambda state: state["config"].update({"octree.leaf_size": -1.0}))
+
+
 @pytest.fixture(scope="module")
 def one_scan():
     """A mapper after one noiseless scan of which 200 rays were drawn: (mapper, hits (N,3),

@@ -1,0 +1,58 @@
+"""Atomic file output: the old file survives any failed write, and the reason is the OSError."""
+import errno
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from conftest import fill_disk, remount
+from hessianforge_ros import atomic
+
+
+def _leftovers(folder):
+    return [p.name for p in folder.iterdir() if ".partial" in p.name]
+
+
+def test_a_failing_writer_leaves_the_old_file_and_no_partial_file(tmp_path):
+    target = tmp_path / "map.pt"
+    target.write_bytes(b"old")
+
+    def half_then_fail(handle):
+        handle.write(b"new, half")
+        raise RuntimeError("the writer broke")
+
+    with pytest.raises(RuntimeError, match="the writer broke"):
+        atomic.write_with(target, half_then_fail)
+    assert target.read_bytes() == b"old" and not _leftovers(tmp_path)
+    atomic.write_with(target, lambda handle: handle.write(b"new"))
+    assert target.read_bytes() == b"new"
+    atomic.write_with(tmp_path / "made" / "anew.bin", lambda handle: handle.write(b"x"))  # folders made
+    assert (tmp_path / "made" / "anew.bin").read_bytes() == b"x"
+
+
+def test_full_and_read_only_disks_raise_their_reason_and_keep_the_old_files(disk):
+    state = {"features": torch.zeros(2_000_000)}  # 8 MB
+    mesh = trimesh.creation.icosphere(subdivisions=6)
+    for name in ("map.pt", "mesh.ply"):
+        (disk / name).write_bytes(b"old")
+    fill_disk(disk, 64 * 1024)
+    # torch.save itself reports a full disk as "enforce fail ... unexpected pos"
+    with pytest.raises(OSError) as full:
+        atomic.write_with(disk / "map.pt", lambda handle: torch.save(state, handle))
+    assert full.value.errno == errno.ENOSPC
+    with pytest.raises(OSError) as full:
+        atomic.export_mesh(mesh, disk / "mesh.ply")
+    assert full.value.errno == errno.ENOSPC
+    (disk / "filler").unlink()
+    remount(disk, "ro")
+    try:
+        with pytest.raises(OSError) as read_only:
+            atomic.write_with(disk / "map.pt", lambda handle: torch.save(state, handle))
+        assert read_only.value.errno == errno.EROFS
+    finally:
+        remount(disk, "rw")
+    assert (disk / "map.pt").read_bytes() == (disk / "mesh.ply").read_bytes() == b"old"
+    assert not _leftovers(disk)
+    atomic.write_with(disk / "map.pt", lambda handle: torch.save(state, handle))
+    np.testing.assert_array_equal(torch.load(disk / "map.pt", weights_only=True)["features"].numpy(), 0.0)
