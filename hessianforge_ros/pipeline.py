@@ -74,13 +74,14 @@ class MappedSequence:
 
 def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = None,
                  poses: str = "odometry", steps: int | None = None, final_steps: int | None = None,
-                 pipelined: bool = True, source: str = "") -> MappedSequence:
+                 pipelined: bool = True, source: str = "", on_scan=None) -> MappedSequence:
     """Map ``scans`` (``total`` of them, for the progress bar) posed by KISS-ICP (``poses``
     "odometry") or by their ground truth ("gt"): ``steps`` optimiser steps a scan (default
     ``trainer.steps_per_scan``), then ``final_steps`` (default ``trainer.final_steps``). With
     odometry and a ground truth for every scan, the odometry frame is anchored to the ground
     truth at the first pose's time, so mesh and poses land in the dataset's frame. ``source``
-    names the input in errors. Raises ValueError (no scan, a scan without its pose, a failed
+    names the input in errors; ``on_scan(mapper, scan)``, if given, is called after each scan is
+    mapped (benchmarks sample memory there). Raises ValueError (no scan, a scan without its pose, a failed
     scan) or RuntimeError (the front-end process)."""
     use_odometry = poses == "odometry"
     front = None
@@ -119,6 +120,8 @@ def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = N
             timing["front_end_s"] += front_s
             timing["training_s"] += time.perf_counter() - t2
             n += 1
+            if on_scan is not None:
+                on_scan(mapper, scan)
         if n == 0:
             raise ValueError(f"{source}: no scans read")
         t_final = time.perf_counter()

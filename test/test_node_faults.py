@@ -14,7 +14,6 @@ import shutil
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,8 +179,6 @@ def test_a_stop_signal_leads_to_a_saved_map_within_the_shutdown_timeout_whatever
 @pytest.mark.ros
 @pytest.mark.parametrize("content", [b"", b"not a map at all", None])
 def test_a_map_file_that_is_not_a_map_stops_the_node_with_status_1(prefix, tmp_path, content):
-    import subprocess
-
     path = tmp_path / "map.pt"
     if content is not None:
         path.write_bytes(content)

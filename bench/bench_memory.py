@@ -1,0 +1,292 @@
+"""Memory on a long drive: does it grow with the surface mapped, or with the time driven?
+
+    python bench/bench_memory.py [--km 2] [--out DIR] [--skip-map] [--skip-node] [--params FILE]
+
+Run it in the built environment. A simulated street is driven out and back (``--km`` in all, half
+each way: the way back sees no new surface, so whatever grows on it grows with time), by a 32-beam
+LiDAR at 10 Hz, 2 cm range noise, speed easing in and out at the ends (up to ~13 m/s).
+
+1. ``map``'s engine (``pipeline.map_sequence``, KISS-ICP poses, the front-end process) with cheap
+   training: every 100 scans the resident memory of the process and its front end, and the bytes
+   of each part (octree features, Adam's moments, replay buffer, hit map, mesh cache, poses), with
+   the km driven and the octree's leaves (the surface); then the peak while the whole mesh is saved.
+2. The installed node, fed the same scans live at 10 Hz over DDS, its mesh subscribed (so it
+   meshes): resident memory every 10 s; stopped with SIGINT, it saves.
+
+Prints both tables with the growth per km out and per km back, and writes DIR/memory.json,
+DIR/memory.md and DIR/memory.png (atomically).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bench_online import LIB, STATUS, Watcher, ros_env, tree_rss_mb  # noqa: E402
+from hessianforge_ros import atomic  # noqa: E402
+from hessianforge_ros.config import load_config  # noqa: E402
+from hessianforge_ros.datasets.scans import Scan  # noqa: E402
+from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
+from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
+from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
+
+LIDAR = LidarConfig(beams=32, columns=1024, max_range=60.0)
+# cheap training (the point is memory): the node's CPU profile with few steps a scan
+CHEAP = {"trainer.steps_per_scan": 2, "trainer.final_steps": 0, "node.profile": "cpu"}
+MAP_SAMPLE_EVERY = 100  # scans
+NODE_SAMPLE_S = 10.0
+
+
+@dataclass
+class OutAndBack(Trajectory):
+    """Along +x for ``one_way`` m and back to the start (the sensor keeps facing +x), in
+    ``duration`` s; the speed eases in and out at both ends (a cosine profile)."""
+    one_way: float = 500.0
+    duration: float = 240.0
+
+    def distance(self, t: float) -> float:
+        return 0.5 * self.one_way * (1.0 - np.cos(2.0 * np.pi * min(max(t, 0.0), self.duration) / self.duration))
+
+    def driven(self, t: float) -> float:
+        """Metres driven after ``t`` s (out, then back)."""
+        half = 0.5 * self.duration
+        return self.distance(t) if t <= half else 2.0 * self.one_way - self.distance(t)
+
+
+def drive(km: float, seed: int):
+    """(trajectory, scan count, a function k -> Scan of sweep k) for a drive of ``km`` km."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    one_way = 500.0 * km
+    trajectory = OutAndBack(start_x=20.0, one_way=one_way, duration=one_way * 2.0 / (13.0 * 2 / np.pi))
+    street = StreetConfig(length=one_way + 60.0, seed=seed, pole_spacing=(4.0, 8.0),
+                          tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0), building_length=(4.0, 8.0))
+    intersector = RayMeshIntersector(make_street(street))
+    count = int(trajectory.duration * LIDAR.rate)
+
+    def sweep(k: int) -> Scan:
+        rng = np.random.default_rng([seed, k])
+        start, end = trajectory.pose(k / LIDAR.rate), trajectory.pose((k + 1) / LIDAR.rate)
+        s = scan(intersector, start, LIDAR, rng, pose_end=end)
+        return Scan(s.points, s.times, k / LIDAR.rate, start)
+
+    return trajectory, count, sweep
+
+
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+def growth(rows: list[dict], key: str, half_km: float) -> tuple[float, float]:
+    """Slope of ``key`` (MB) per km on the way out and on the way back (least squares)."""
+    out = [r for r in rows if r["km"] <= half_km]
+    back = [r for r in rows if r["km"] > half_km]
+
+    def slope(part):
+        if len(part) < 2:
+            return float("nan")
+        return float(np.polyfit([r["km"] for r in part], [r[key] for r in part], 1)[0])
+
+    return slope(out), slope(back)
+
+
+def run_map(cfg, km: float, seed: int, out: Path) -> dict:
+    from hessianforge_ros.pipeline import map_sequence
+
+    trajectory, count, sweep = drive(km, seed)
+    rows = []
+
+    def sample(mapper, s: Scan):
+        k = int(round(s.stamp * LIDAR.rate))
+        if k % MAP_SAMPLE_EVERY and k != count - 1:
+            return
+        parts = {name: b / 2**20 for name, b in mapper.memory().items()}
+        own = rss_mb(os.getpid())
+        rows.append({"scan": k, "km": trajectory.driven(s.stamp) / 1000.0,
+                     "leaves": mapper.trainer.field.octree.num_leaves(),
+                     "rss_mb": own, "front_end_rss_mb": tree_rss_mb(os.getpid()) - own, **parts})
+
+    started = time.perf_counter()
+    result = map_sequence(cfg, (sweep(k) for k in range(count)), total=count, final_steps=0,
+                          on_scan=sample, source="bench drive")
+    drive_s = time.perf_counter() - started
+    before_save = rss_mb(os.getpid(), "VmHWM")
+    t0 = time.perf_counter()
+    atomic.export_mesh(result.mesh, out / "map_mesh.ply")
+    return {"rows": rows, "scans": count, "drive_s": drive_s, "peak_rss_drive_mb": before_save,
+            "peak_rss_with_mesh_mb": rss_mb(os.getpid(), "VmHWM"), "mesh_faces": int(len(result.mesh.faces)),
+            "save_s": time.perf_counter() - t0 + result.timing.get("meshing_s", 0.0)}
+
+
+def run_node(settings: Path, km: float, seed: int, out: Path) -> dict:
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from msg_adapters.point_cloud2 import to_point_cloud2
+
+    trajectory, count, sweep = drive(km, seed)
+    print(f"node: simulating {count} scans ...", flush=True)
+    clouds = [to_point_cloud2(s.points, 100.0 + s.stamp, "lidar", times=s.times)
+              for s in (sweep(k) for k in range(count))]
+    domain = random.randint(1, 100)
+    env = ros_env(domain)
+    log = open(out / "mapper.log", "w")
+    node = subprocess.Popen([str(LIB / "mapper"), "--ros-args", "--params-file", str(settings),
+                             "-p", f"node.output_dir:={out / 'node'}", "-p", "node.status_period:=5.0"],
+                            stdout=log, stderr=subprocess.STDOUT, env=env)
+    watcher = Watcher(domain)  # subscribes to the mesh, so the node meshes
+    publisher = watcher.node.create_publisher(PointCloud2, "/points",
+                                              QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
+    rows, peak, stop = [], 0.0, threading.Event()
+    published = [0]
+
+    def sampler():
+        while not stop.wait(NODE_SAMPLE_S):
+            k = published[0]
+            rows.append({"scan": k, "km": trajectory.driven(k / LIDAR.rate) / 1000.0,
+                         "rss_mb": tree_rss_mb(node.pid)})
+
+    try:
+        deadline = time.monotonic() + 180.0
+        while publisher.get_subscription_count() == 0:
+            if node.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("the node did not subscribe:\n" + (out / "mapper.log").read_text()[-3000:])
+            time.sleep(0.2)
+        time.sleep(2.0)
+        threading.Thread(target=sampler, daemon=True).start()
+        t0 = time.monotonic()
+        for k, cloud in enumerate(clouds):
+            due = t0 + k / LIDAR.rate
+            time.sleep(max(0.0, due - time.monotonic()))
+            publisher.publish(cloud)
+            published[0] = k + 1
+            peak = max(peak, tree_rss_mb(node.pid)) if k % 10 == 0 else peak
+        drive_s = time.monotonic() - t0
+        time.sleep(1.0)
+        stop.set()
+        stopped = time.monotonic()
+        node.send_signal(signal.SIGINT)
+        while node.poll() is None:
+            peak = max(peak, tree_rss_mb(node.pid))
+            time.sleep(0.25)
+            if time.monotonic() - stopped > 600:
+                node.kill()
+                raise RuntimeError("the node did not exit within 600 s of SIGINT")
+        stop_s = time.monotonic() - stopped
+    finally:
+        stop.set()
+        if node.poll() is None:
+            node.kill()
+        log.close()
+        watcher.close()
+    text = (out / "mapper.log").read_text()
+    found = STATUS.findall(text)
+    if node.returncode != 0 or not found:
+        raise RuntimeError(f"the node failed (exit {node.returncode}):\n{text[-3000:]}")
+    s = found[-1]
+    return {"rows": rows, "scans": count, "received": int(s[0]), "ingested": int(s[1]),
+            "dropped": int(s[3]), "failed": int(s[5]), "drive_s": drive_s, "stop_to_exit_s": stop_s,
+            "peak_rss_mb": peak}
+
+
+def report(result: dict) -> str:
+    km, half = result["km"], result["km"] / 2.0
+    lines = [f"# Memory on a {km:g} km drive, out and back ({LIDAR.beams}-beam LiDAR at 10 Hz)", ""]
+    if "map" in result:
+        m = result["map"]
+        parts = ["rss_mb", "front_end_rss_mb", "octree", "adam", "replay", "hit_map", "mesh_cache", "poses"]
+        lines += [f"`map` engine: {m['scans']} scans in {m['drive_s']:.0f} s; peak resident "
+                  f"{m['peak_rss_drive_mb']:.0f} MB driving, {m['peak_rss_with_mesh_mb']:.0f} MB with the "
+                  f"whole mesh ({m['mesh_faces']} faces) saved", "",
+                  "| km | leaves | " + " | ".join(parts) + " |", "|" + "---:|" * (len(parts) + 2)]
+        for r in m["rows"]:
+            lines.append(f"| {r['km']:.2f} | {r['leaves']} | " + " | ".join(f"{r[p]:.1f}" for p in parts) + " |")
+        lines += ["", "| MB per km | out | back |", "|---|---:|---:|"]
+        for p in parts + ["leaves"]:
+            o, b = growth(m["rows"], p, half)
+            lines.append(f"| {p} | {o:.1f} | {b:.1f} |")
+        lines.append("")
+    if "node" in result:
+        n = result["node"]
+        o, b = growth(n["rows"], "rss_mb", half)
+        lines += [f"node: {n['received']} of {n['scans']} scans received, {n['ingested']} ingested, "
+                  f"{n['dropped']} dropped; peak resident {n['peak_rss_mb']:.0f} MB (node and front end); "
+                  f"{o:.1f} MB per km out, {b:.1f} MB per km back; SIGINT -> exit {n['stop_to_exit_s']:.1f} s", ""]
+        lines += ["| km | resident MB |", "|---:|---:|"] + [f"| {r['km']:.2f} | {r['rss_mb']:.0f} |" for r in n["rows"]]
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    if "map" in result:
+        rows = result["map"]["rows"]
+        x = [r["scan"] / LIDAR.rate for r in rows]
+        for key in ("rss_mb", "octree", "adam", "replay", "hit_map", "mesh_cache"):
+            ax.plot(x, [r[key] for r in rows], label=f"map: {key}")
+    if "node" in result:
+        rows = result["node"]["rows"]
+        ax.plot([r["scan"] / LIDAR.rate for r in rows], [r["rss_mb"] for r in rows], "k--", label="node: resident")
+    turn = result["map"]["scans"] / LIDAR.rate / 2 if "map" in result else None
+    if turn:
+        ax.axvline(turn, color="grey", lw=0.8)
+        ax.text(turn, ax.get_ylim()[1] * 0.95, " turn back", color="grey")
+    ax.set_xlabel("drive time (s)")
+    ax.set_ylabel("MB")
+    ax.set_title(f"Memory on a {result['km']:g} km drive, out and back")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    with atomic.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--km", type=float, default=2.0, help="length of the drive, out and back (km)")
+    parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=Path("out/bench_memory"))
+    parser.add_argument("--params", type=Path, default=None, help="settings (default: cheap training)")
+    parser.add_argument("--skip-map", action="store_true")
+    parser.add_argument("--skip-node", action="store_true")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    settings = args.params
+    if settings is None:
+        settings = args.out / "settings.yaml"
+        settings.write_text(yaml.safe_dump({"/**": {"ros__parameters": CHEAP}}))
+    result = {"km": args.km, "lidar": {"beams": LIDAR.beams, "columns": LIDAR.columns}}
+    if not args.skip_map:
+        result["map"] = run_map(load_config(settings), args.km, args.seed, args.out)
+    if not args.skip_node:
+        result["node"] = run_node(settings, args.km, args.seed, args.out)
+    text = report(result)
+    print(text)
+    atomic.write_text(args.out / "memory.md", text)
+    atomic.write_text(args.out / "memory.json", json.dumps(result, indent=1))
+    plot(result, args.out / "memory.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
