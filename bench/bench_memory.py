@@ -1,6 +1,6 @@
 """Memory on a long drive: does it grow with the surface mapped, or with the time driven?
 
-    python bench/bench_memory.py [--km 2] [--out DIR] [--skip-map] [--skip-node] [--params FILE]
+    python bench/bench_memory.py [--km 2] [--laps 1] [--out DIR] [--skip-map] [--skip-node] [--params FILE]
 
 Run it in the built environment. A simulated street is driven out and back (``--km`` in all, half
 each way: the way back sees no new surface, so whatever grows on it grows with time), by a 32-beam
@@ -11,7 +11,9 @@ LiDAR at 10 Hz, 2 cm range noise, speed easing in and out at the ends (up to ~13
    of each part (octree features, Adam's moments, replay buffer, hit map, mesh cache, poses), with
    the km driven and the octree's leaves (the surface); then the peak while the whole mesh is saved.
 2. The installed node, fed the same scans live at 10 Hz over DDS, its mesh subscribed (so it
-   meshes): resident memory every 10 s; stopped with SIGINT, it saves.
+   meshes), ``--laps`` times over (a soak: the same street again and again, the map no longer
+   growing): every 10 s its resident memory (node and front end), its thread count and its
+   status line; stopped with SIGINT, it saves.
 
 Prints both tables with the growth per km out and per km back, and writes DIR/memory.json,
 DIR/memory.md and DIR/memory.png (atomically).
@@ -38,7 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from bench_online import LIB, STATUS, Watcher, ros_env, tree_rss_mb  # noqa: E402
 from hessianforge_ros import atomic  # noqa: E402
-from hessianforge_ros.config import load_config  # noqa: E402
+from hessianforge_ros.config import PROFILES, load_config  # noqa: E402
 from hessianforge_ros.datasets.scans import Scan  # noqa: E402
 from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
 from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
@@ -46,7 +48,7 @@ from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
 
 LIDAR = LidarConfig(beams=32, columns=1024, max_range=60.0)
 # cheap training (the point is memory): the node's CPU profile with few steps a scan
-CHEAP = {"trainer.steps_per_scan": 2, "trainer.final_steps": 0, "node.profile": "cpu"}
+CHEAP = {**PROFILES["cpu"], "trainer.steps_per_scan": 2, "trainer.final_steps": 0, "node.profile": "cpu"}
 MAP_SAMPLE_EVERY = 100  # scans
 NODE_SAMPLE_S = 10.0
 
@@ -87,11 +89,16 @@ def drive(km: float, seed: int):
     return trajectory, count, sweep
 
 
-def rss_mb(pid: int, field: str = "VmRSS") -> float:
+def rss_field(pid: int, field: str) -> float:
+    """A number of /proc/PID/status (kB for the memory fields)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1024.0
+            return float(line.split()[1])
     return 0.0
+
+
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    return rss_field(pid, field) / 1024.0
 
 
 def growth(rows: list[dict], key: str, half_km: float) -> tuple[float, float]:
@@ -135,7 +142,7 @@ def run_map(cfg, km: float, seed: int, out: Path) -> dict:
             "save_s": time.perf_counter() - t0 + result.timing.get("meshing_s", 0.0)}
 
 
-def run_node(settings: Path, km: float, seed: int, out: Path) -> dict:
+def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> dict:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
@@ -145,6 +152,10 @@ def run_node(settings: Path, km: float, seed: int, out: Path) -> dict:
     print(f"node: simulating {count} scans ...", flush=True)
     clouds = [to_point_cloud2(s.points, 100.0 + s.stamp, "lidar", times=s.times)
               for s in (sweep(k) for k in range(count))]
+    total = laps * count
+
+    def km_at(k: int) -> float:
+        return (k // count * 2.0 * trajectory.one_way + trajectory.driven(k % count / LIDAR.rate)) / 1000.0
     domain = random.randint(1, 100)
     env = ros_env(domain)
     log = open(out / "mapper.log", "w")
@@ -160,8 +171,11 @@ def run_node(settings: Path, km: float, seed: int, out: Path) -> dict:
     def sampler():
         while not stop.wait(NODE_SAMPLE_S):
             k = published[0]
-            rows.append({"scan": k, "km": trajectory.driven(k / LIDAR.rate) / 1000.0,
-                         "rss_mb": tree_rss_mb(node.pid)})
+            found = STATUS.findall((out / "mapper.log").read_text(errors="replace"))
+            status = found[-1] if found else ("0",) * 11
+            rows.append({"scan": k, "km": km_at(k), "rss_mb": tree_rss_mb(node.pid),
+                         "threads": int(rss_field(node.pid, "Threads")), "received": int(status[0]),
+                         "ingested": int(status[1]), "dropped": int(status[3]), "steps": int(status[10])})
 
     try:
         deadline = time.monotonic() + 180.0
@@ -172,7 +186,9 @@ def run_node(settings: Path, km: float, seed: int, out: Path) -> dict:
         time.sleep(2.0)
         threading.Thread(target=sampler, daemon=True).start()
         t0 = time.monotonic()
-        for k, cloud in enumerate(clouds):
+        for k in range(total):
+            cloud = clouds[k % count]
+            cloud.header.stamp.sec, cloud.header.stamp.nanosec = 100 + k // 10, (k % 10) * 100_000_000
             due = t0 + k / LIDAR.rate
             time.sleep(max(0.0, due - time.monotonic()))
             publisher.publish(cloud)
@@ -201,7 +217,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path) -> dict:
     if node.returncode != 0 or not found:
         raise RuntimeError(f"the node failed (exit {node.returncode}):\n{text[-3000:]}")
     s = found[-1]
-    return {"rows": rows, "scans": count, "received": int(s[0]), "ingested": int(s[1]),
+    return {"rows": rows, "scans": total, "laps": laps, "received": int(s[0]), "ingested": int(s[1]),
             "dropped": int(s[3]), "failed": int(s[5]), "drive_s": drive_s, "stop_to_exit_s": stop_s,
             "peak_rss_mb": peak}
 
@@ -225,11 +241,17 @@ def report(result: dict) -> str:
         lines.append("")
     if "node" in result:
         n = result["node"]
-        o, b = growth(n["rows"], "rss_mb", half)
-        lines += [f"node: {n['received']} of {n['scans']} scans received, {n['ingested']} ingested, "
-                  f"{n['dropped']} dropped; peak resident {n['peak_rss_mb']:.0f} MB (node and front end); "
-                  f"{o:.1f} MB per km out, {b:.1f} MB per km back; SIGINT -> exit {n['stop_to_exit_s']:.1f} s", ""]
-        lines += ["| km | resident MB |", "|---:|---:|"] + [f"| {r['km']:.2f} | {r['rss_mb']:.0f} |" for r in n["rows"]]
+        laps = n.get("laps", 1)
+        o, b = growth(n["rows"], "rss_mb", half if laps == 1 else km)
+        parts = ("out", "back") if laps == 1 else ("the first lap", "the later laps")
+        lines += [f"node: {laps} lap(s), {n['received']} of {n['scans']} scans received, {n['ingested']} "
+                  f"ingested, {n['dropped']} dropped; peak resident {n['peak_rss_mb']:.0f} MB (node and front "
+                  f"end); {o:.1f} MB per km {parts[0]}, {b:.1f} MB per km {parts[1]}; SIGINT -> exit "
+                  f"{n['stop_to_exit_s']:.1f} s", ""]
+        lines += ["| scan | km | resident MB | threads | received | ingested | dropped | steps |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['scan']} | {r['km']:.2f} | {r['rss_mb']:.0f} | {r['threads']} | {r['received']} | "
+                  f"{r['ingested']} | {r['dropped']} | {r['steps']} |" for r in n["rows"]]
     return "\n".join(lines) + "\n"
 
 
@@ -264,6 +286,7 @@ def plot(result: dict, path: Path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--km", type=float, default=2.0, help="length of the drive, out and back (km)")
+    parser.add_argument("--laps", type=int, default=1, help="drives of the node over the same street (a soak)")
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--out", type=Path, default=Path("out/bench_memory"))
     parser.add_argument("--params", type=Path, default=None, help="settings (default: cheap training)")
@@ -279,7 +302,7 @@ def main(argv=None) -> int:
     if not args.skip_map:
         result["map"] = run_map(load_config(settings), args.km, args.seed, args.out)
     if not args.skip_node:
-        result["node"] = run_node(settings, args.km, args.seed, args.out)
+        result["node"] = run_node(settings, args.km, args.seed, args.out, args.laps)
     text = report(result)
     print(text)
     atomic.write_text(args.out / "memory.md", text)

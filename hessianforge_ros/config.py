@@ -200,6 +200,8 @@ class NodeConfig:
                           "/tf_static when they differ")
     publish_map_to_odom: bool = _f(True, "publish the identity map -> odom on /tf_static (off where "
                                    "a localiser publishes it)")
+    path_spacing: float = _f(0.5, "poses on ~/path at least this far apart (m; 0: every pose)", min=0.0)
+    path_period: float = _f(1.0, "seconds between ~/path publications, at least", min=0.0)
     position_covariance: float = _f(0.1, "variance of each position coordinate of ~/odometry (m^2); "
                                     "its twist's from two poses' (m^2/s^2)", min=0.0)
     orientation_covariance: float = _f(0.1, "variance of each rotation angle of ~/odometry (rad^2); "

@@ -13,7 +13,8 @@ Topics (``~`` is the node name, ``/mapper`` by default):
   from ``node.position_covariance`` and ``node.orientation_covariance``), the same pose as
   ``odom -> base`` on /tf with the static ``map -> odom`` (identity) and ``base -> sensor``
   (``node.base_to_sensor``, when they differ) on /tf_static (``tf_output.TfOutput``; frames in
-  ``frames.Frames``), ``~/path`` (nav_msgs/Path of every pose so far, in ``node.map_frame``)
+  ``frames.Frames``), ``~/path`` (nav_msgs/Path in ``node.map_frame``, its poses
+  ``node.path_spacing`` apart, at most once every ``node.path_period`` s)
   and ``~/mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST markers, one per tile of the
   map, ``tiles.MeshTiles``: each update holds only the tiles that changed and DELETEs for those
   gone, a new subscriber gets the whole mesh once). Path and mesh are transient-local.
@@ -158,7 +159,8 @@ class MapperNode(Node):
         self.path = PathMsg()
         self.path.header.frame_id = ncfg.map_frame  # map -> odom is the identity
         for stamp, pose in self.mapper.poses:  # a restored map keeps its trajectory
-            append_to_path(self.path, self.tf.frames.base_pose(pose), stamp)
+            append_to_path(self.path, self.tf.frames.base_pose(pose), stamp, ncfg.path_spacing)
+        self._path_published = -float("inf")  # time.monotonic() of the last ~/path
 
         self.odometry_pub = self.create_publisher(Odometry, "~/odometry", RELIABLE)
         self.path_pub = self.create_publisher(PathMsg, "~/path", LATCHED)
@@ -377,10 +379,13 @@ class MapperNode(Node):
         odometry.header.stamp = stamp
         self.odometry_pub.publish(odometry)
         self.tf.publish_pose(base, stamp)
-        append_to_path(self.path, base, result.pose_time)
-        self.path.poses[-1].header.stamp = stamp
+        if append_to_path(self.path, base, result.pose_time, ncfg.path_spacing):
+            self.path.poses[-1].header.stamp = stamp
         self.path.header.stamp = stamp
-        self.path_pub.publish(self.path)
+        now = time.monotonic()
+        if now - self._path_published >= ncfg.path_period:  # its size grows with the drive
+            self._path_published = now
+            self.path_pub.publish(self.path)
 
     # ------------------------------------------------------------------ mesh
     def _mesh_if_watched(self) -> None:

@@ -212,17 +212,21 @@ def matrix_to_odometry(transform, stamp: float, frame_id: str, child_frame_id: s
     return msg
 
 
-def append_to_path(path, transform, stamp: float, max_poses: int | None = None):
-    """Append a pose to an rclpy ``nav_msgs.msg.Path`` in place and return the path.
+def append_to_path(path, transform, stamp: float, min_spacing: float = 0.0) -> bool:
+    """Append a pose to an rclpy ``nav_msgs.msg.Path`` in place, unless it lies within
+    ``min_spacing`` (m) of the path's last pose (a path that grows with the distance driven, not
+    with time). Returns whether it was appended; the header stamp becomes ``stamp`` either way.
 
     Args:
         path: the Path; its ``header.frame_id`` is the parent frame of ``transform``.
         transform: (4, 4) pose to append.
-        stamp: stamp (s) of the new pose; also becomes the path's header stamp.
-        max_poses: if given, the oldest poses are dropped to keep at most this many.
+        stamp: stamp (s) of the new pose.
     """
-    path.poses.append(matrix_to_pose_stamped(transform, stamp, path.header.frame_id))
-    if max_poses is not None and len(path.poses) > max_poses:
-        del path.poses[:len(path.poses) - max_poses]
+    t = np.asarray(transform, dtype=np.float64)
     path.header.stamp = seconds_to_time(stamp)
-    return path
+    if path.poses and min_spacing > 0.0:
+        last = path.poses[-1].pose.position
+        if np.linalg.norm(t[:3, 3] - [last.x, last.y, last.z]) < min_spacing:
+            return False
+    path.poses.append(matrix_to_pose_stamped(t, stamp, path.header.frame_id))
+    return True

@@ -377,7 +377,7 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     # sensor mounted on a base, turned a quarter turn
     mount = [0.4, 0.0, 1.2, 0.0, 0.0, 90.0]
     settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 10**6,
-                "node.base_frame": "base_link", "node.base_to_sensor": mount}
+                "node.base_frame": "base_link", "node.base_to_sensor": mount, "node.path_spacing": 0.0}
     base_to_sensor = mount_matrix(mount)
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
         node = run.node

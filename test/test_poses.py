@@ -131,17 +131,19 @@ def test_body_velocity_of_a_car_turning_left():
     np.testing.assert_allclose(linear, step[:3, :3].T @ [10.0, 0.0, 0.0], atol=1e-9)
 
 
-def test_path_append_and_trim():
+def test_path_keeps_poses_at_least_the_spacing_apart():
     path = Path()
     path.header.frame_id = "map"
-    for k in range(5):
+    for k in range(9):
         t = np.eye(4)
-        t[0, 3] = k
-        assert append_to_path(path, t, 10.0 + k, max_poses=3) is path
-    assert [p.pose.position.x for p in path.poses] == [2.0, 3.0, 4.0]
+        t[0, 3] = 0.3 * k  # 0.3 m a pose
+        assert append_to_path(path, t, 10.0 + k, min_spacing=0.5) == (k in (0, 2, 4, 6, 8))
+    assert [round(p.pose.position.x, 6) for p in path.poses] == [0.0, 0.6, 1.2, 1.8, 2.4]
     assert all(p.header.frame_id == "map" for p in path.poses)
-    assert time_to_seconds(path.header.stamp) == pytest.approx(14.0)
-    assert time_to_seconds(path.poses[-1].header.stamp) == pytest.approx(14.0)
+    assert time_to_seconds(path.header.stamp) == pytest.approx(18.0)
+    assert time_to_seconds(path.poses[-1].header.stamp) == pytest.approx(18.0)
+    assert append_to_path(path, np.eye(4), 19.0)  # no spacing: every pose
+    assert len(path.poses) == 6
 
 
 @pytest.mark.parametrize("seconds,sec,nanosec", [
