@@ -31,7 +31,8 @@ queues each scan's update for the training thread, which writes it into the map 
 The node subscribes once the front-end process has started. When the front end falls behind the
 sensor, the next scans are thinned (``workers.Pacer``: a share of their hits is walked, never
 less than ``node.min_share``, and as many rays drawn), not dropped; only a scan arriving with
-``node.max_in_flight`` still in the front end is dropped. The training thread steps on the replay buffer continuously while scans
+``node.max_in_flight`` still in the front end is dropped, and so is the oldest update queued for
+training when 4 x ``node.max_in_flight`` wait there (memory stays bounded when applying lags). The training thread steps on the replay buffer continuously while scans
 come, then until it has run ``trainer.steps_per_scan`` steps per scan ingested, then rests. The
 meshing thread (``workers.MeshWorker``, every ``node.mesh_period`` s, at training's priority and
 at most a quarter of the time) re-meshes around the sensor when the field changed and someone
@@ -149,7 +150,8 @@ class MapperNode(Node):
         self._save_lock = threading.Lock()
         self.pacer = Pacer(min_share=ncfg.min_share)
         self.training = TrainingWorker(self.mapper, self.cfg.trainer.steps_per_scan,
-                                       self._on_training_error, self._on_applied)
+                                       self._on_training_error, self._on_applied,
+                                       max_pending=4 * ncfg.max_in_flight)
 
         try:
             self.tf = TfOutput(self, ncfg)
@@ -263,7 +265,7 @@ class MapperNode(Node):
         stats = self.mapper.stats
         vertices, faces = self.mesh_size
         return (f"status: scans {self.received} received, {self.ingested} ingested ({self.thinned} "
-                f"thinned), {self.dropped} dropped, {self.malformed} malformed, {self.failed} failed, "
+                f"thinned), {self.dropped + self.training.discarded} dropped, {self.malformed} malformed, {self.failed} failed, "
                 f"{self.front.in_flight + self.training.pending} in flight | front end {1e3 * self.front_seconds:.0f} ms a scan, "
                 f"share {self.pacer.share:.2f} | training {stats.steps_per_second():.1f} steps/s, "
                 f"{stats.steps} steps | memory {sum(memory.values()) / 2**20:.1f} MB (octree "
@@ -339,7 +341,10 @@ class MapperNode(Node):
                     busy = sum(item.update.seconds.values())
                     self.front_seconds = busy if self.front_seconds == 0 else 0.9 * self.front_seconds + 0.1 * busy
                     self.pacer.finished(busy)
-                    self.training.add(item.update)
+                    if not self.training.add(item.update):
+                        self.warn("discarded", f"training is {self.training.pending} scans behind: the "
+                                               f"oldest queued scan was discarded ({self.training.discarded} "
+                                               "so far, counted as dropped)")
                 elif isinstance(item, Failure):
                     self._stamps.pop(item.scan_id, None)
                     self.failed += 1

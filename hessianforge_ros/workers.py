@@ -100,7 +100,7 @@ class TrainingWorker(threading.Thread):
     10 Hz two thirds of a drive's scans were still unapplied when it ended.
     """
 
-    def __init__(self, mapper, steps_per_scan: int, on_error, on_applied=None):
+    def __init__(self, mapper, steps_per_scan: int, on_error, on_applied=None, max_pending: int = 32):
         super().__init__(name="training", daemon=True)
         self.mapper = mapper
         self.steps_per_scan = steps_per_scan
@@ -108,15 +108,25 @@ class TrainingWorker(threading.Thread):
         self.on_applied = on_applied  # called with each update once it is in the map
         self.steps = 0
         self.failed = 0
+        self.max_pending = max_pending  # updates queued at most: beyond, the oldest is discarded
+        self.discarded = 0
         self._budget = 0
         self._updates: collections.deque = collections.deque()
         self._wake = threading.Event()
         self._halt = threading.Event()
 
-    def add(self, update) -> None:
-        """Queue a scan's update (``ingest.ScanUpdate``) for the map."""
+    def add(self, update) -> bool:
+        """Queue a scan's update (``ingest.ScanUpdate``) for the map. Returns False when the
+        queue was full and its oldest update was discarded to make room (memory stays bounded
+        when applying falls behind)."""
+        kept = True
+        if len(self._updates) >= self.max_pending:
+            self._updates.popleft()
+            self.discarded += 1
+            kept = False
         self._updates.append(update)
         self._wake.set()
+        return kept
 
     def scans_added(self, count: int = 1) -> None:
         """``count`` scans joined the map: that many more scans' worth of steps."""

@@ -95,6 +95,23 @@ def test_training_worker_waits_while_there_is_nothing_to_train_on():
         assert worker.stop(timeout=10.0)
 
 
+def test_training_worker_queue_is_bounded_and_discards_the_oldest():
+    applied = []
+
+    class Applying(_FakeMapper):
+        def apply(self, update):
+            applied.append(update)
+
+    worker = TrainingWorker(Applying(), steps_per_scan=0, on_error=print, max_pending=3)
+    assert [worker.add(k) for k in range(5)] == [True, True, True, False, False]
+    assert worker.pending == 3 and worker.discarded == 2
+    worker.start()
+    try:
+        assert _wait(lambda: applied == [2, 3, 4])  # the newest three, in order
+    finally:
+        assert worker.stop(timeout=10.0)
+
+
 def test_mesh_worker_keeps_its_period_and_its_duty_and_survives_a_failure():
     starts, errors, niceness = [], [], []
     work_s = [0.01]
