@@ -46,35 +46,89 @@ def _grow(array: torch.Tensor, size: int) -> torch.Tensor:
     return grown
 
 
+MERGE_SHARE = 1 / 16  # the recent run of a SortedKeys is merged once it is this share of the main run
+MIN_MERGE = 1 << 16  # ... and holds at least this many keys
+
+
+def _merged(keys, values, new_keys, new_values):
+    """Two sorted runs of distinct keys (with their values) as one sorted run."""
+    if new_keys.numel() == 0:
+        return keys, values
+    if new_keys.device.type == "cpu":  # numpy's insert: a merge of 5k into 150k in 0.5 ms, not 1.3
+        pos = np.searchsorted(keys.numpy(), new_keys.numpy())
+        return (torch.from_numpy(np.insert(keys.numpy(), pos, new_keys.numpy())),
+                torch.from_numpy(np.insert(values.numpy(), pos, new_values.numpy())))
+    # new key j lands after the j new keys before it and the old keys below it
+    n, m = keys.numel(), new_keys.numel()
+    at = torch.searchsorted(keys, new_keys) + torch.arange(m, device=new_keys.device)
+    old = torch.ones(n + m, dtype=torch.bool, device=new_keys.device)
+    old[at] = False
+    merged_keys = torch.empty(n + m, dtype=torch.int64, device=new_keys.device)
+    merged_values = torch.empty_like(merged_keys)
+    merged_keys[at], merged_values[at] = new_keys, new_values
+    merged_keys[old], merged_values[old] = keys, values
+    return merged_keys, merged_values
+
+
+def _find_in(keys, values, query):
+    if keys.numel() == 0:
+        return torch.zeros_like(query), torch.zeros(query.shape, dtype=torch.bool, device=query.device)
+    pos = torch.searchsorted(keys, query).clamp_(max=keys.numel() - 1)
+    found = keys[pos] == query
+    return torch.where(found, values[pos], torch.zeros_like(query)), found
+
+
 class SortedKeys:
-    """A set of int64 keys kept sorted, with one int64 value per key (a tiny vectorised hash map)."""
+    """A set of int64 keys kept sorted, with one int64 value per key (a tiny vectorised hash map).
+
+    It is held as two sorted runs: the main one and a recent one that inserted keys join; the
+    recent run is merged into the main one once it holds ``MERGE_SHARE`` as many keys. A merge
+    copies the whole table, so inserting costs amortised time in proportion to what is inserted
+    and to the small recent run, not to the table (a map of millions of leaves copied them all at
+    every scan). ``keys`` and ``values`` give the merged table; assigning ``keys`` replaces the
+    table (then assign ``values`` too).
+    """
 
     def __init__(self, device: torch.device):
-        self.keys = torch.empty(0, dtype=torch.int64, device=device)
-        self.values = torch.empty(0, dtype=torch.int64, device=device)
+        empty = torch.empty(0, dtype=torch.int64, device=device)
+        self._keys, self._values = empty, empty
+        self._new_keys, self._new_values = empty, empty
 
     def __len__(self) -> int:
-        return int(self.keys.numel())
+        return int(self._keys.numel() + self._new_keys.numel())
 
-    def locate(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(M,) keys -> (positions (M,) in ``keys``, meaningful where found, found (M,) bool)."""
-        if len(self) == 0:
-            zeros = torch.zeros_like(query)
-            return zeros, torch.zeros(query.shape, dtype=torch.bool, device=query.device)
-        pos = torch.searchsorted(self.keys, query).clamp_(max=len(self) - 1)
-        return pos, self.keys[pos] == query
+    def _merge(self) -> None:
+        if self._new_keys.numel():
+            self._keys, self._values = _merged(self._keys, self._values, self._new_keys, self._new_values)
+            self._new_keys = self._new_values = self._new_keys[:0]
+
+    @property
+    def keys(self) -> torch.Tensor:
+        self._merge()
+        return self._keys
+
+    @keys.setter
+    def keys(self, keys: torch.Tensor) -> None:
+        self._keys = keys
+        self._new_keys = self._new_values = keys[:0]
+
+    @property
+    def values(self) -> torch.Tensor:
+        self._merge()
+        return self._values
+
+    @values.setter
+    def values(self, values: torch.Tensor) -> None:
+        self._merge()
+        self._values = values
 
     def find(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(M,) keys -> (values (M,) with 0 where absent, found (M,) bool)."""
-        pos, found = self.locate(query)
-        if len(self) == 0:
-            return pos, found
-        return torch.where(found, self.values[pos], torch.zeros_like(query)), found
-
-    def add(self, query: torch.Tensor) -> None:
-        """Add 1 to the value of each present key of ``query`` (M,), once per occurrence."""
-        pos, found = self.locate(query)
-        self.values.index_add_(0, pos[found], torch.ones_like(pos[found]))
+        values, found = _find_in(self._keys, self._values, query)
+        if self._new_keys.numel():
+            recent, in_recent = _find_in(self._new_keys, self._new_values, query)
+            values, found = torch.where(in_recent, recent, values), found | in_recent
+        return values, found
 
     def missing(self, candidates: torch.Tensor, unique: bool = False) -> torch.Tensor:
         """The candidates not yet in the set, sorted and without repeats (``unique``: the
@@ -85,26 +139,14 @@ class SortedKeys:
 
     def insert(self, new_keys: torch.Tensor, new_values: torch.Tensor) -> None:
         """Add keys known to be absent (see ``missing``), sorted, with their values."""
-        n, m = len(self), int(new_keys.numel())
-        if m == 0:
+        if new_keys.numel() == 0:
             return
-        if new_keys.device.type == "cpu":  # numpy's insert: a merge of 5k into 150k in 0.5 ms, not 1.3
-            pos = np.searchsorted(self.keys.numpy(), new_keys.numpy())
-            self.keys = torch.from_numpy(np.insert(self.keys.numpy(), pos, new_keys.numpy()))
-            self.values = torch.from_numpy(np.insert(self.values.numpy(), pos, new_values.numpy()))
-            return
-        # new key j lands after the j new keys before it and the old keys below it
-        at = torch.searchsorted(self.keys, new_keys) + torch.arange(m, device=new_keys.device)
-        old = torch.ones(n + m, dtype=torch.bool, device=new_keys.device)
-        old[at] = False
-        keys = torch.empty(n + m, dtype=torch.int64, device=new_keys.device)
-        values = torch.empty_like(keys)
-        keys[at], values[at] = new_keys, new_values
-        keys[old], values[old] = self.keys, self.values
-        self.keys, self.values = keys, values
+        self._new_keys, self._new_values = _merged(self._new_keys, self._new_values, new_keys, new_values)
+        if self._new_keys.numel() >= max(MIN_MERGE, MERGE_SHARE * self._keys.numel()):
+            self._merge()
 
     def nbytes(self) -> int:
-        return self.keys.numel() * 8 + self.values.numel() * 8
+        return len(self) * 16
 
 
 @dataclass

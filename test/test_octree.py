@@ -139,3 +139,27 @@ def test_leaves_seen_free_are_kept_apart_from_allocation_and_in_state():
     old_map = tree.state()
     del old_map["seen_leaves"]  # a map saved before leaves were marked: every allocated leaf is seen
     assert FeatureOctree.from_state(old_map).seen_free(pts).tolist() == [True, True, False, True]
+
+
+@pytest.mark.parametrize("min_merge", [4, 1 << 16])
+def test_sorted_keys_match_a_dict_through_inserts_finds_and_merges(monkeypatch, min_merge):
+    from hessianforge_ros import octree as octree_module
+
+    monkeypatch.setattr(octree_module, "MIN_MERGE", min_merge)  # 4: merges happen all along
+    table, reference = octree_module.SortedKeys(torch.device("cpu")), {}
+    rng = np.random.default_rng(8)
+    for _ in range(60):
+        candidates = torch.from_numpy(rng.integers(-500, 500, rng.integers(1, 40)))
+        new = table.missing(candidates)
+        assert new.tolist() == sorted(set(candidates.tolist()) - set(reference))
+        values = torch.from_numpy(rng.integers(0, 10**6, new.numel()))
+        table.insert(new, values)
+        reference.update(zip(new.tolist(), values.tolist()))
+        query = torch.from_numpy(rng.integers(-600, 600, 50))
+        found_values, found = table.find(query)
+        for q, v, f in zip(query.tolist(), found_values.tolist(), found.tolist()):
+            assert f == (q in reference) and v == reference.get(q, 0)
+        assert len(table) == len(reference)
+    assert table.keys.tolist() == sorted(reference)
+    assert table.values.tolist() == [reference[k] for k in sorted(reference)]
+    assert table.nbytes() == 16 * len(reference)
