@@ -165,6 +165,23 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
     watcher = Watcher(domain)  # subscribes to the mesh, so the node meshes
     publisher = watcher.node.create_publisher(PointCloud2, "/points",
                                               QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
+    from nav_msgs.msg import Odometry
+
+    latest = {}  # the newest odometry: its position in the odometry frame (the first scan's)
+    watcher.node.create_subscription(
+        Odometry, "/mapper/odometry",
+        lambda m: latest.update(stamp=m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec,
+                                xyz=np.array([m.pose.pose.position.x, m.pose.pose.position.y,
+                                              m.pose.pose.position.z])),
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    first = np.linalg.inv(trajectory.pose(0.0))
+
+    def drift() -> float:
+        """Metres between the newest odometry pose and the ground truth at its time."""
+        if "stamp" not in latest:
+            return float("nan")
+        t = (latest["stamp"] - 100.0) % (count / LIDAR.rate)
+        return float(np.linalg.norm(latest["xyz"] - (first @ trajectory.pose(t))[:3, 3]))
     rows, peak, stop = [], 0.0, threading.Event()
     published = [0]
 
@@ -175,7 +192,8 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
             status = found[-1] if found else ("0",) * 11
             rows.append({"scan": k, "km": km_at(k), "rss_mb": tree_rss_mb(node.pid),
                          "threads": int(rss_field(node.pid, "Threads")), "received": int(status[0]),
-                         "ingested": int(status[1]), "dropped": int(status[3]), "steps": int(status[10])})
+                         "ingested": int(status[1]), "dropped": int(status[3]), "steps": int(status[10]),
+                         "drift_m": drift()})
 
     try:
         deadline = time.monotonic() + 180.0
@@ -248,10 +266,11 @@ def report(result: dict) -> str:
                   f"ingested, {n['dropped']} dropped; peak resident {n['peak_rss_mb']:.0f} MB (node and front "
                   f"end); {o:.1f} MB per km {parts[0]}, {b:.1f} MB per km {parts[1]}; SIGINT -> exit "
                   f"{n['stop_to_exit_s']:.1f} s", ""]
-        lines += ["| scan | km | resident MB | threads | received | ingested | dropped | steps |",
-                  "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += ["| scan | km | resident MB | threads | received | ingested | dropped | steps | drift m |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         lines += [f"| {r['scan']} | {r['km']:.2f} | {r['rss_mb']:.0f} | {r['threads']} | {r['received']} | "
-                  f"{r['ingested']} | {r['dropped']} | {r['steps']} |" for r in n["rows"]]
+                  f"{r['ingested']} | {r['dropped']} | {r['steps']} | {r.get('drift_m', float('nan')):.2f} |"
+                  for r in n["rows"]]
     return "\n".join(lines) + "\n"
 
 
