@@ -21,7 +21,7 @@ IN_ENV = source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VEN
 DEMO_DIR := bags/demo_street
 DEMO_OUT := out/demo
 
-.PHONY: help venv build test test-all demo bench bench-online bench-quality clean
+.PHONY: help venv build test test-all demo bench bench-online bench-quality bench-memory soak clean
 
 help:
 	@echo "make demo      simulate a street, bag it, replay it into the mapper node, save the mesh"
@@ -30,6 +30,8 @@ help:
 	@echo "make bench     the speed benchmarks (print tables, write JSON under out/bench)"
 	@echo "make bench-online   the node on a street replayed at 10 Hz against the same scans mapped offline"
 	@echo "make bench-quality  the reconstruction-quality table (ablation rows and baselines)"
+	@echo "make bench-memory   memory per part and per km on a 2 km drive, through map and the node"
+	@echo "make soak           the node fed 30 minutes at 10 Hz (15 laps of a 500 m street)"
 
 $(STAMP): requirements.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11 or newer is required")'
@@ -83,6 +85,12 @@ bench-online: build
 bench-quality: build $(BENCH_STAMP)
 	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 100 --columns 1024 \
 	  --params params/offline_cpu.yaml --jobs 2
+
+bench-memory: build
+	$(IN_ENV) python bench/bench_memory.py --km 2 --out out/bench_memory
+
+soak: build
+	$(IN_ENV) python bench/bench_memory.py --km 1 --laps 15 --skip-map --out out/soak
 
 clean:
 	rm -rf build install log out

@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import random
-import signal
 import subprocess
 import sys
 import threading
@@ -38,7 +37,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench_online import LIB, STATUS, Watcher, ros_env, tree_rss_mb  # noqa: E402
+from bench_online import LIB, STATUS, Watcher, ros_env, stop_node, tree_rss_mb  # noqa: E402
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import PROFILES, load_config  # noqa: E402
 from hessianforge_ros.datasets.scans import Scan  # noqa: E402
@@ -215,15 +214,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
         drive_s = time.monotonic() - t0
         time.sleep(1.0)
         stop.set()
-        stopped = time.monotonic()
-        node.send_signal(signal.SIGINT)
-        while node.poll() is None:
-            peak = max(peak, tree_rss_mb(node.pid))
-            time.sleep(0.25)
-            if time.monotonic() - stopped > 600:
-                node.kill()
-                raise RuntimeError("the node did not exit within 600 s of SIGINT")
-        stop_s = time.monotonic() - stopped
+        stop_s, peak = stop_node(node, peak, 600.0)
     finally:
         stop.set()
         if node.poll() is None:

@@ -82,6 +82,20 @@ def tree_rss_mb(pid: int) -> float:
     return total / 1024.0
 
 
+def stop_node(node: subprocess.Popen, peak: float, timeout: float) -> tuple[float, float]:
+    """SIGINT the node and wait for its exit: (seconds it took, the peak resident MB so far and
+    during the shutdown); RuntimeError when it outlasts ``timeout`` s (it is killed)."""
+    stop_at = time.monotonic()
+    node.send_signal(signal.SIGINT)
+    while node.poll() is None:
+        peak = max(peak, tree_rss_mb(node.pid))
+        time.sleep(0.25)
+        if time.monotonic() - stop_at > timeout:
+            node.kill()
+            raise RuntimeError(f"the node did not exit within {timeout:.0f} s of SIGINT")
+    return time.monotonic() - stop_at, peak
+
+
 class Watcher:
     """An rclpy node in this process: when each pose and each mesh arrived (wall time)."""
 
@@ -159,15 +173,7 @@ def run_online(seq: Path, settings: Path, out: Path, env: dict) -> dict:
             raise RuntimeError(f"replay failed:\n{replay_out}")
         drive_s = time.monotonic() - (started or time.monotonic())
         time.sleep(0.5)
-        stop_at = time.monotonic()
-        node.send_signal(signal.SIGINT)
-        while node.poll() is None:
-            peak = max(peak, tree_rss_mb(node.pid))
-            time.sleep(0.25)
-            if time.monotonic() - stop_at > 300:
-                node.kill()
-                raise RuntimeError("the node did not exit within 300 s of SIGINT")
-        stop_s = time.monotonic() - stop_at
+        stop_s, peak = stop_node(node, peak, 300.0)
     finally:
         if node.poll() is None:
             node.kill()

@@ -187,13 +187,19 @@ class _RunsCode:
         return (open, (self.marker, "w"))
 
 
-def test_a_map_file_holds_only_tensors_and_data_and_one_that_would_run_code_is_refused(tmp_path):
+def _saved_one_scan_map(path):
+    """A mapper after one scan, its checkpoint saved at ``path``."""
     mapper = Mapper(small_config(**{"sampling.rays_per_scan": 300}), use_odometry=False)
     origin = TRAJECTORY[0]
     noisy, _ = scenes.scan(origin, noise=0.01, rng=np.random.default_rng(0), max_range=8.0)
     mapper.record_pose(0.0, np.eye(4))
     mapper.ingest(noisy, origin)
-    mapper.save_checkpoint(tmp_path / "map.pt")
+    mapper.save_checkpoint(path)
+    return mapper
+
+
+def test_a_map_file_holds_only_tensors_and_data_and_one_that_would_run_code_is_refused(tmp_path):
+    mapper = _saved_one_scan_map(tmp_path / "map.pt")
     torch.load(tmp_path / "map.pt", weights_only=True)  # no pickled object in it
     restored = Mapper.from_checkpoint(tmp_path / "map.pt", use_odometry=False)
     np.testing.assert_array_equal(restored.front.state()["hit_map"], mapper.front.state()["hit_map"])
@@ -208,12 +214,7 @@ def test_a_map_file_holds_only_tensors_and_data_and_one_that_would_run_code_is_r
 
 
 def test_a_damaged_or_foreign_map_file_is_refused_naming_it(tmp_path):
-    mapper = Mapper(small_config(**{"sampling.rays_per_scan": 300}), use_odometry=False)
-    origin = TRAJECTORY[0]
-    noisy, _ = scenes.scan(origin, noise=0.01, rng=np.random.default_rng(0), max_range=8.0)
-    mapper.record_pose(0.0, np.eye(4))
-    mapper.ingest(noisy, origin)
-    mapper.save_checkpoint(tmp_path / "map.pt")
+    _saved_one_scan_map(tmp_path / "map.pt")
     good = (tmp_path / "map.pt").read_bytes()
     (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 3])
     (tmp_path / "noise.pt").write_bytes(np.random.default_rng(1).bytes(4096))
