@@ -37,7 +37,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench_online import LIB, STATUS, Watcher, ros_env, stop_node, tree_rss_mb  # noqa: E402
+from bench_online import LIB, STATUS, Watcher, last_status, ros_env, stop_node, tree_rss_mb  # noqa: E402
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import PROFILES, load_config  # noqa: E402
 from hessianforge_ros.datasets.scans import Scan  # noqa: E402
@@ -221,11 +221,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
             node.kill()
         log.close()
         watcher.close()
-    text = (out / "mapper.log").read_text()
-    found = STATUS.findall(text)
-    if node.returncode != 0 or not found:
-        raise RuntimeError(f"the node failed (exit {node.returncode}):\n{text[-3000:]}")
-    s = found[-1]
+    _, s = last_status(node, out / "mapper.log")
     return {"rows": rows, "scans": total, "laps": laps, "received": int(s[0]), "ingested": int(s[1]),
             "dropped": int(s[3]), "failed": int(s[5]), "drive_s": drive_s, "stop_to_exit_s": stop_s,
             "peak_rss_mb": peak}

@@ -96,6 +96,15 @@ def stop_node(node: subprocess.Popen, peak: float, timeout: float) -> tuple[floa
     return time.monotonic() - stop_at, peak
 
 
+def last_status(node: subprocess.Popen, log: Path) -> tuple[str, tuple]:
+    """(the node's log, the fields of its last status line); RuntimeError when it failed."""
+    text = log.read_text()
+    found = STATUS.findall(text)
+    if node.returncode != 0 or not found:
+        raise RuntimeError(f"the node failed (exit {node.returncode}):\n{text[-3000:]}")
+    return text, found[-1]
+
+
 class Watcher:
     """An rclpy node in this process: when each pose and each mesh arrived (wall time)."""
 
@@ -180,11 +189,7 @@ def run_online(seq: Path, settings: Path, out: Path, env: dict) -> dict:
         log.close()
         delays = watcher.delays()
         watcher.close()
-    text = (out / "mapper.log").read_text()
-    found = STATUS.findall(text)
-    if node.returncode != 0 or not found:
-        raise RuntimeError(f"the node failed (exit {node.returncode}):\n{text[-3000:]}")
-    s = found[-1]
+    text, s = last_status(node, out / "mapper.log")
     final = FINAL.findall(text)
     return {"received": int(s[0]), "ingested": int(s[1]), "thinned": int(s[2]), "dropped": int(s[3]),
             "malformed": int(s[4]), "failed": int(s[5]), "front_end_ms": int(s[7]),
