@@ -128,6 +128,7 @@ def run_map(cfg, km: float, seed: int, out: Path) -> dict:
         rows.append({"scan": k, "km": trajectory.driven(s.stamp) / 1000.0,
                      "leaves": mapper.trainer.field.octree.num_leaves(),
                      "rss_mb": own, "front_end_rss_mb": tree_rss_mb(os.getpid()) - own, **parts})
+        atomic.write_text(out / "map_rows.json", json.dumps(rows))  # kept if the run dies
 
     started = time.perf_counter()
     result = map_sequence(cfg, (sweep(k) for k in range(count)), total=count, final_steps=0,
@@ -193,6 +194,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
                          "threads": int(rss_field(node.pid, "Threads")), "received": int(status[0]),
                          "ingested": int(status[1]), "dropped": int(status[3]), "steps": int(status[10]),
                          "drift_m": drift()})
+            atomic.write_text(out / "node_rows.json", json.dumps(rows))  # kept if the run dies
 
     try:
         deadline = time.monotonic() + 180.0

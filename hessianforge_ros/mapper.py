@@ -213,26 +213,35 @@ class Mapper:
             mesh = mesher.update(snapshot, center)
         return self.refine(mesh) if refine else mesh
 
-    def full_mesh(self, refine: bool = True) -> trimesh.Trimesh:
-        """The whole map at full resolution (also refreshes the local cache)."""
-        snapshot = self.snapshot()
+    def full_mesh(self, refine: bool = True, live: bool = False) -> trimesh.Trimesh:
+        """The whole map at full resolution (also refreshes the local cache). ``live``: mesh the
+        field itself, under the training lock, rather than a frozen copy of it (for when training
+        is over: a copy of a large map's octree is gigabytes)."""
         with self._mesh_lock:
-            mesh = self.mesher.full_mesh(snapshot)
+            if live:
+                with self.lock:
+                    mesh = self.mesher.full_mesh(self.trainer.field)
+            else:
+                mesh = self.mesher.full_mesh(self.snapshot())
         return self.refine(mesh) if refine else mesh
 
     def snapshot(self):
         """A frozen copy of the field (``NeuralSDF``), taken between two steps."""
         return self.trainer.snapshot()
 
-    def mesh_seconds(self) -> float:
-        """About how long ``save_mesh`` would take now (s), from a sample of blocks meshed."""
-        snapshot = self.snapshot()
+    def mesh_seconds(self, live: bool = False) -> float:
+        """About how long ``save_mesh`` would take now (s), from a sample of blocks meshed
+        (``live`` as for ``full_mesh``)."""
         with self._mesh_lock:
-            return self.mesher.estimate_seconds(snapshot)
+            if live:
+                with self.lock:
+                    return self.mesher.estimate_seconds(self.trainer.field)
+            return self.mesher.estimate_seconds(self.snapshot())
 
     # ------------------------------------------------------------------ files
-    def save_mesh(self, path: str | Path, refine: bool = True) -> trimesh.Trimesh:
-        mesh = self.full_mesh(refine)
+    def save_mesh(self, path: str | Path, refine: bool = True, live: bool = False) -> trimesh.Trimesh:
+        """``full_mesh`` written atomically to ``path``; returns it."""
+        mesh = self.full_mesh(refine, live)
         atomic.export_mesh(mesh, path)
         return mesh
 

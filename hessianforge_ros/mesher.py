@@ -194,6 +194,7 @@ class Mesher:
 
     def full_mesh(self, field: NeuralSDF) -> trimesh.Trimesh:
         """Re-mesh every allocated block (refreshes the cache) and return the whole map's mesh."""
+        self.cache = {}  # not two whole caches at once
         self.cache = self.mesh_blocks(field, self.blocks(field))
         return self._assemble()
 

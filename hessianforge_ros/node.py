@@ -428,12 +428,13 @@ class MapperNode(Node):
     def mapped(self) -> bool:
         return self.ingested > 0 or self.restored
 
-    def save_mesh(self) -> Path:
+    def save_mesh(self, live: bool = False) -> Path:
+        """mesh.ply of the whole map; ``live``: of the field itself (training has stopped)."""
         if not self.mapped():
             raise NothingMapped("nothing mapped yet (no scan has been ingested)")
         path = self.output_dir / "mesh.ply"
         with self._save_lock:
-            mesh = self.mapper.save_mesh(path)
+            mesh = self.mapper.save_mesh(path, live=live)
         self.get_logger().info(f"wrote {path} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
         return path
 
@@ -544,10 +545,11 @@ class MapperNode(Node):
             return 0
         # training and the front end are done: the final steps and the save take every core
         torch.set_num_threads(available_cores())
-        save_s = SAVE_MARGIN * self.mapper.mesh_seconds()
+        save_s = SAVE_MARGIN * self.mapper.mesh_seconds(live=True)
         self.final_steps(deadline - save_s, save_s)
         failed = 0
-        for save in (self.save_mesh, self.save_poses):  # each file on its own: one failing keeps the other
+        saves = (lambda: self.save_mesh(live=True), self.save_poses)  # training is over: no copy of the field
+        for save in saves:  # each file on its own: one failing keeps the other
             try:
                 save()
             except Exception as exc:

@@ -129,7 +129,7 @@ def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = N
             todo, desc="final steps", unit="step", disable=len(todo) == 0))
         timing["final_s"] = time.perf_counter() - t_final
         t3 = time.perf_counter()
-        mesh = mapper.full_mesh(refine=False)
+        mesh = mapper.full_mesh(refine=False, live=True)  # training is over
         if use_odometry and len(gt_track) == n:
             stamps, track = zip(*gt_track)
             anchor = pose_at(np.array(stamps), np.stack(track), mapper.poses[0][0])
