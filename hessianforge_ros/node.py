@@ -67,7 +67,6 @@ import threading
 import time
 from pathlib import Path
 
-import torch
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
@@ -90,26 +89,22 @@ from .config import (PROFILES, ConfigError, MapperConfig, check_setting, config_
 from .device import pick_device
 from .front_end_process import Failure, FrontEndProcess, PoseResult, UpdateResult
 from .mapper import Mapper
+from .node_files import MapFiles
 from .node_parameters import descriptor, is_ros_parameter
-from .runtime import available_cores, keep_freed_memory
+from .runtime import keep_freed_memory
 from .tf_output import NO_TF, TfOutput
 from .tiles import MeshTiles
 from .workers import MeshWorker, Pacer, Throttle, TrainingWorker
 
 NODE_NAME = "mapper"
 FRONT_END_START_S = 120.0  # seconds the front-end process may take to start
-SAVE_MARGIN = 1.3  # the save's estimate (its meshing) widened for the refinement and the writing
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-class NothingMapped(RuntimeError):
-    """A save was asked for before any scan was ingested."""
-
-
-class MapperNode(Node):
+class MapperNode(MapFiles, Node):
     def __init__(self, cli_args: list[str] | None = None):
         super().__init__(NODE_NAME, cli_args=cli_args)
         self.cfg, self.profile = self._read_settings()  # raises ConfigError
@@ -423,139 +418,3 @@ class MapperNode(Node):
         changed = {tile: (to_odom(vertices), faces) for tile, (vertices, faces) in changed.items()}
         self.mesh_pub.publish(tiles_to_markers(changed, removed, self.cfg.node.map_frame, stamp,
                                                self._heights))
-
-    # ------------------------------------------------------------------ files
-    def mapped(self) -> bool:
-        return self.ingested > 0 or self.restored
-
-    def save_mesh(self, live: bool = False) -> Path:
-        """mesh.ply of the whole map; ``live``: of the field itself (training has stopped)."""
-        if not self.mapped():
-            raise NothingMapped("nothing mapped yet (no scan has been ingested)")
-        path = self.output_dir / "mesh.ply"
-        with self._save_lock:
-            mesh = self.mapper.save_mesh(path, live=live)
-        self.get_logger().info(f"wrote {path} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
-        return path
-
-    def save_poses(self) -> Path:
-        path = self.output_dir / "poses.txt"
-        with self._save_lock:
-            self.mapper.save_poses(path)
-        self.get_logger().info(f"wrote {path} ({len(self.mapper.poses)} poses)")
-        return path
-
-    def save_map(self) -> tuple[Path, Path]:
-        if not self.mapped():
-            raise NothingMapped("nothing mapped yet (no scan has been ingested)")
-        path = self.output_dir / "map.pt"
-        with self._save_lock:
-            self.mapper.save_checkpoint(path)
-        self.get_logger().info(f"wrote {path}")
-        return path, self.save_poses()
-
-    def _answer(self, response, action):
-        try:
-            response.message = action()
-            response.success = True
-        except NothingMapped as exc:
-            response.success, response.message = False, str(exc)
-        except Exception as exc:
-            response.success = False
-            response.message = f"{type(exc).__name__}: {exc}"
-            self.get_logger().error(f"save failed: {response.message}")
-        return response
-
-    def _on_save_mesh(self, request, response):
-        return self._answer(response, lambda: str(self.save_mesh()))
-
-    def _on_save_map(self, request, response):
-        def action():
-            checkpoint, poses = self.save_map()
-            return f"{checkpoint} (poses: {poses})"
-        return self._answer(response, action)
-
-    # ------------------------------------------------------------------ shutdown
-    def final_steps(self, deadline: float, save_s: float = 0.0) -> None:
-        """Up to ``trainer.final_steps`` replay-only steps, learning rate decayed
-        (``Trainer.consolidate``), until ``deadline`` (time.monotonic()); ``save_s``: the time
-        the save after them is expected to take (s, logged). A signal (KeyboardInterrupt) or an
-        error ends them early; the field as it is then gets saved."""
-        steps = self.cfg.trainer.final_steps
-        if steps <= 0 or self.ingested == 0:
-            return
-        log, started = self.get_logger(), time.monotonic()
-        log.info(f"final steps: {steps} over the whole map before saving, for at most "
-                 f"{max(0.0, deadline - started):.0f} s (a second signal skips the rest; the "
-                 f"save takes about {save_s:.0f} s)")
-        progress = Throttle(self.cfg.node.status_period)
-        progress.admit("final steps")  # the line above is the first of the period
-        done = 0
-
-        def logged(steps_range):
-            nonlocal done
-            for i in steps_range:
-                if progress.admit("final steps")[0]:
-                    log.info(f"final steps: {done}/{steps}")
-                yield i
-                done = i + 1  # consolidate has taken step i when it asks for the next
-
-        try:
-            self._in_final_steps = True  # a second stop signal ends them (KeyboardInterrupt)
-            losses = self.mapper.consolidate(progress=logged, deadline=deadline)
-            log.info(f"final steps: {done}/{steps} in {time.monotonic() - started:.1f} s, "
-                     f"loss {losses.get('total', float('nan')):.4f}")
-        except KeyboardInterrupt:
-            log.warning(f"final steps interrupted after {done}/{steps}: saving the field as it is")
-        except Exception as exc:
-            log.error(f"final steps failed after {done}/{steps} ({type(exc).__name__}: {exc}): "
-                      "saving the field as it is")
-        finally:
-            self._in_final_steps = False
-
-    def holds_signals(self) -> bool:
-        """Whether a stop signal now is held back (counted, not raised): while closing, except
-        during the final steps, which it cuts short."""
-        return self._closing and not self._in_final_steps
-
-    def close(self) -> int:
-        """Stop taking scans, ingest those in flight, settle the field and save it within
-        ``node.shutdown_timeout`` (the final steps end in time for the save, whose length is
-        estimated by meshing a sample of the map; a save longer than the whole timeout still
-        runs to its end). Returns the exit status (0, or 1 when the final save failed)."""
-        deadline = time.monotonic() + self.cfg.node.shutdown_timeout
-        self._closing = True
-        self.meshing.stop()  # waits for a meshing in progress
-        for lock in (self._scan_lock, self._save_lock):
-            with lock:  # wait for a callback still running
-                pass
-        if self.front.in_flight:
-            self.get_logger().info(f"ingesting the {self.front.in_flight} scans in flight before exit")
-        # the front end's share of the time: half of it at most
-        while self.front.in_flight > 0 and self.front.alive and time.monotonic() < deadline - 0.5 * self.cfg.node.shutdown_timeout:
-            time.sleep(0.02)
-        self.front.close()
-        self.results.join(5.0)
-        self.training.stop()
-        self.log_status()
-        if not self.cfg.node.save_on_shutdown:
-            return 0
-        if not self.mapped():
-            self.get_logger().info("nothing mapped: no files written")
-            return 0
-        # training and the front end are done: the final steps and the save take every core
-        torch.set_num_threads(available_cores())
-        save_s = SAVE_MARGIN * self.mapper.mesh_seconds(live=True)
-        self.final_steps(deadline - save_s, save_s)
-        failed = 0
-        saves = (lambda: self.save_mesh(live=True), self.save_poses)  # training is over: no copy of the field
-        for save in saves:  # each file on its own: one failing keeps the other
-            try:
-                save()
-            except Exception as exc:
-                failed += 1
-                self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")
-        if self.signals_held:
-            self.get_logger().warning(f"{self.signals_held} stop signal(s) held back while closing: "
-                                      "the save came first")
-        return 1 if failed else 0
