@@ -283,7 +283,8 @@ def plot(result: dict, path: Path) -> None:
         ax.text(turn, ax.get_ylim()[1] * 0.95, " turn back", color="grey")
     ax.set_xlabel("drive time (s)")
     ax.set_ylabel("MB")
-    ax.set_title(f"Memory on a {result['km']:g} km drive, out and back")
+    laps = result.get("node", {}).get("laps", 1)
+    ax.set_title(f"Memory on a {result['km']:g} km drive, out and back" + (f", {laps} times" if laps > 1 else ""))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     with atomic.atomic_path(path) as tmp:

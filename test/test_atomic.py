@@ -1,5 +1,7 @@
 """Atomic file output: the old file survives any failed write, and the reason is the OSError."""
 import errno
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -29,6 +31,9 @@ def test_a_failing_writer_leaves_the_old_file_and_no_partial_file(tmp_path):
     assert target.read_bytes() == b"new"
     atomic.write_with(tmp_path / "made" / "anew.bin", lambda handle: handle.write(b"x"))  # folders made
     assert (tmp_path / "made" / "anew.bin").read_bytes() == b"x"
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~umask  # readable as any new file, not 0600
 
 
 def test_full_and_read_only_disks_raise_their_reason_and_keep_the_old_files(disk):
