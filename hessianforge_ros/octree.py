@@ -24,129 +24,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 
 from . import morton
+from .sorted_keys import SortedKeys, grow
 from .config import OctreeConfig
 from .jets import Jet
 
 # The 8 corner offsets of a node, in (x, y, z) bit order: corner c has offset ((c>>0)&1, (c>>1)&1, (c>>2)&1).
 CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
-
-
-def _grow(array: torch.Tensor, size: int) -> torch.Tensor:
-    """``array`` (C, ...) with at least ``size`` rows: itself, or a copy of doubled capacity."""
-    if size <= array.shape[0]:
-        return array
-    grown = torch.zeros((max(2 * array.shape[0], size, 1024), *array.shape[1:]), dtype=array.dtype,
-                        device=array.device)
-    grown[: array.shape[0]] = array
-    return grown
-
-
-MERGE_SHARE = 1 / 16  # the recent run of a SortedKeys is merged once it is this share of the main run
-MIN_MERGE = 1 << 16  # ... and holds at least this many keys
-
-
-def _merged(keys, values, new_keys, new_values):
-    """Two sorted runs of distinct keys (with their values) as one sorted run."""
-    if new_keys.numel() == 0:
-        return keys, values
-    if new_keys.device.type == "cpu":  # numpy's insert: a merge of 5k into 150k in 0.5 ms, not 1.3
-        pos = np.searchsorted(keys.numpy(), new_keys.numpy())
-        return (torch.from_numpy(np.insert(keys.numpy(), pos, new_keys.numpy())),
-                torch.from_numpy(np.insert(values.numpy(), pos, new_values.numpy())))
-    # new key j lands after the j new keys before it and the old keys below it
-    n, m = keys.numel(), new_keys.numel()
-    at = torch.searchsorted(keys, new_keys) + torch.arange(m, device=new_keys.device)
-    old = torch.ones(n + m, dtype=torch.bool, device=new_keys.device)
-    old[at] = False
-    merged_keys = torch.empty(n + m, dtype=torch.int64, device=new_keys.device)
-    merged_values = torch.empty_like(merged_keys)
-    merged_keys[at], merged_values[at] = new_keys, new_values
-    merged_keys[old], merged_values[old] = keys, values
-    return merged_keys, merged_values
-
-
-def _find_in(keys, values, query):
-    if keys.numel() == 0:
-        return torch.zeros_like(query), torch.zeros(query.shape, dtype=torch.bool, device=query.device)
-    pos = torch.searchsorted(keys, query).clamp_(max=keys.numel() - 1)
-    found = keys[pos] == query
-    return torch.where(found, values[pos], torch.zeros_like(query)), found
-
-
-class SortedKeys:
-    """A set of int64 keys kept sorted, with one int64 value per key (a tiny vectorised hash map).
-
-    It is held as two sorted runs: the main one and a recent one that inserted keys join; the
-    recent run is merged into the main one once it holds ``MERGE_SHARE`` as many keys. A merge
-    copies the whole table, so inserting costs amortised time in proportion to what is inserted
-    and to the small recent run, not to the table (a map of millions of leaves copied them all at
-    every scan). ``keys`` and ``values`` give the merged table; assigning ``keys`` replaces the
-    table (then assign ``values`` too).
-    """
-
-    def __init__(self, device: torch.device):
-        empty = torch.empty(0, dtype=torch.int64, device=device)
-        self._keys, self._values = empty, empty
-        self._new_keys, self._new_values = empty, empty
-
-    def __len__(self) -> int:
-        return int(self._keys.numel() + self._new_keys.numel())
-
-    def _merge(self) -> None:
-        if self._new_keys.numel():
-            self._keys, self._values = _merged(self._keys, self._values, self._new_keys, self._new_values)
-            self._new_keys = self._new_values = self._new_keys[:0]
-
-    @property
-    def keys(self) -> torch.Tensor:
-        self._merge()
-        return self._keys
-
-    @keys.setter
-    def keys(self, keys: torch.Tensor) -> None:
-        self._keys = keys
-        self._new_keys = self._new_values = keys[:0]
-
-    @property
-    def values(self) -> torch.Tensor:
-        self._merge()
-        return self._values
-
-    @values.setter
-    def values(self, values: torch.Tensor) -> None:
-        self._merge()
-        self._values = values
-
-    def find(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(M,) keys -> (values (M,) with 0 where absent, found (M,) bool)."""
-        values, found = _find_in(self._keys, self._values, query)
-        if self._new_keys.numel():
-            recent, in_recent = _find_in(self._new_keys, self._new_values, query)
-            values, found = torch.where(in_recent, recent, values), found | in_recent
-        return values, found
-
-    def missing(self, candidates: torch.Tensor, unique: bool = False) -> torch.Tensor:
-        """The candidates not yet in the set, sorted and without repeats (``unique``: the
-        candidates are sorted and distinct already)."""
-        if not unique:
-            candidates = morton.unique(candidates)
-        return candidates[~self.find(candidates)[1]]
-
-    def insert(self, new_keys: torch.Tensor, new_values: torch.Tensor) -> None:
-        """Add keys known to be absent (see ``missing``), sorted, with their values."""
-        if new_keys.numel() == 0:
-            return
-        self._new_keys, self._new_values = _merged(self._new_keys, self._new_values, new_keys, new_values)
-        if self._new_keys.numel() >= max(MIN_MERGE, MERGE_SHARE * self._keys.numel()):
-            self._merge()
-
-    def nbytes(self) -> int:
-        return len(self) * 16
 
 
 @dataclass
@@ -220,8 +107,8 @@ class FeatureOctree(nn.Module):
             return
         first_id = len(self.leaves)
         self.leaves.insert(new_leaves, torch.arange(first_id, first_id + m, device=self.device_))
-        self._support = _grow(self._support, first_id + m)
-        self._leaf_rows = _grow(self._leaf_rows, first_id + m)
+        self._support = grow(self._support, first_id + m)
+        self._leaf_rows = grow(self._leaf_rows, first_id + m)
         # an allocated leaf has its nodes and their corners at every level: only new leaves add any
         leaf_ijk = morton.decode(new_leaves)
         offsets = CORNERS.to(self.device_)
@@ -238,7 +125,7 @@ class FeatureOctree(nn.Module):
                 self.counts[level] += new.numel()
                 old = self.features[level]
                 if self.counts[level] > old.shape[0]:
-                    self.features[level] = nn.Parameter(_grow(old.detach(), self.counts[level]))
+                    self.features[level] = nn.Parameter(grow(old.detach(), self.counts[level]))
                 with torch.no_grad():
                     self.features[level][start:self.counts[level]] = torch.randn(
                         new.numel(), self.dim, device=self.device_).to(old.dtype) * self.cfg.feature_init_std
@@ -411,22 +298,21 @@ class FeatureOctree(nn.Module):
         tree = cls(OctreeConfig(**state["cfg"]), device)
         keys = state["leaves"].to(tree.device_)
         m = int(keys.numel())
-        tree.leaves.keys = keys
-        tree.leaves.values = torch.arange(m, device=tree.device_)  # ids in code order
+        tree.leaves.replace(keys, torch.arange(m, device=tree.device_))  # ids in code order
         # maps saved before leaves counted their samples were allocated from samples only
         support = state.get("leaf_support")
         tree._support = support.to(tree.device_).clone() if support is not None else torch.ones_like(keys)
         # in maps saved before leaves were marked seen free, every allocated leaf counts as seen:
         # the mesher's free-side rule then keeps the surface it kept before
         seen = state.get("seen_leaves", state["leaves"])
-        tree.seen.keys = seen.to(tree.device_)
-        tree.seen.values = torch.zeros_like(tree.seen.keys)
+        seen = seen.to(tree.device_)
+        tree.seen.replace(seen, torch.zeros_like(seen))
         leaf_ijk = morton.decode(keys)
         tree._leaf_rows = torch.zeros(m, tree.levels, 8, dtype=torch.int32, device=tree.device_)
         offsets = CORNERS.to(tree.device_)
         for level in range(tree.levels):
-            tree.corners[level].keys = state["corner_keys"][level].to(tree.device_)
-            tree.corners[level].values = state["corner_rows"][level].to(tree.device_)
+            tree.corners[level].replace(state["corner_keys"][level].to(tree.device_),
+                                        state["corner_rows"][level].to(tree.device_))
             feats = state["features"][level].to(tree.device_)
             tree.features[level] = nn.Parameter(feats.clone())
             tree.counts[level] = feats.shape[0]
@@ -439,9 +325,9 @@ class FeatureOctree(nn.Module):
         twin = FeatureOctree(self.cfg, self.device_)
         for name in ("leaves", "seen"):
             src, dst = getattr(self, name), getattr(twin, name)
-            dst.keys, dst.values = src.keys.clone(), src.values.clone()
+            dst.replace(src.keys.clone(), src.values.clone())
         for src, dst in zip(self.corners, twin.corners):
-            dst.keys, dst.values = src.keys.clone(), src.values.clone()
+            dst.replace(src.keys.clone(), src.values.clone())
         n = len(self.leaves)
         twin._support = self._support[:n].clone()
         twin._leaf_rows = self._leaf_rows[:n].clone()

@@ -21,7 +21,7 @@ import torch
 
 from . import morton
 from .config import ReplayConfig
-from .octree import SortedKeys, _grow
+from .sorted_keys import SortedKeys, grow
 from .sampling import Samples
 
 # bytes per sample: points 3*4, label 4, kind 1, cell id 8, rank in its cell 8
@@ -81,11 +81,11 @@ class ReplayBuffer:
         cap = self.cfg.max_per_cell
         self.dead += int(((after - cap).clamp(min=0) - (before - cap).clamp(min=0)).sum())
         end = self.rows + m
-        self._points = _grow(self._points, end)
-        self._labels = _grow(self._labels, end)
-        self._kind = _grow(self._kind, end)
-        self._cell_ids = _grow(self._cell_ids, end)
-        self._rank = _grow(self._rank, end)
+        self._points = grow(self._points, end)
+        self._labels = grow(self._labels, end)
+        self._kind = grow(self._kind, end)
+        self._cell_ids = grow(self._cell_ids, end)
+        self._rank = grow(self._rank, end)
         self._points[self.rows:end] = new.points.detach().to(self.device)
         self._labels[self.rows:end] = new.labels.detach().to(self.device)
         self._kind[self.rows:end] = new.kind.to(self.device)
@@ -103,8 +103,8 @@ class ReplayBuffer:
             return
         ids = torch.arange(self.cells, self.cells + m, device=self.device)
         self.cell_ids.insert(codes, ids)
-        self._codes = _grow(self._codes, self.cells + m)
-        self._totals = _grow(self._totals, self.cells + m)
+        self._codes = grow(self._codes, self.cells + m)
+        self._totals = grow(self._totals, self.cells + m)
         self._codes[ids] = codes
         self._totals[ids] = 0 if totals is None else totals
         self.cells += m

@@ -143,10 +143,10 @@ def test_leaves_seen_free_are_kept_apart_from_allocation_and_in_state():
 
 @pytest.mark.parametrize("min_merge", [4, 1 << 16])
 def test_sorted_keys_match_a_dict_through_inserts_finds_and_merges(monkeypatch, min_merge):
-    from hessianforge_ros import octree as octree_module
+    from hessianforge_ros import sorted_keys
 
-    monkeypatch.setattr(octree_module, "MIN_MERGE", min_merge)  # 4: merges happen all along
-    table, reference = octree_module.SortedKeys(torch.device("cpu")), {}
+    monkeypatch.setattr(sorted_keys, "MIN_MERGE", min_merge)  # 4: merges happen all along
+    table, reference = sorted_keys.SortedKeys(torch.device("cpu")), {}
     rng = np.random.default_rng(8)
     for _ in range(60):
         candidates = torch.from_numpy(rng.integers(-500, 500, rng.integers(1, 40)))
