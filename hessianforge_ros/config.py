@@ -178,6 +178,17 @@ class RefineConfig:
 
 
 @dataclass
+class SubmapConfig:
+    keep_radius: float = _f(150.0, "regions of the map farther than this from the sensor are written to "
+                            "disk and freed; a scan that reaches one loads it back (m; at least "
+                            "sampling.max_range + region_size / 2; 0: the whole map stays in memory)", min=0.0)
+    region_size: float = _f(64.0, "edge of the cubic regions the map is swapped by (m)", min=0.0,
+                            min_exclusive=True)
+    folder: str = _f("", "where swapped regions are written (empty: a temporary folder, removed "
+                     "when the map is closed)")
+
+
+@dataclass
 class OdometryConfig:
     max_range: float = _f(100.0, "KISS-ICP max range (m)", min=0.0, min_exclusive=True)
     min_range: float = _f(0.0, "KISS-ICP min range (m)", min=0.0)
@@ -236,6 +247,7 @@ class MapperConfig:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     mesher: MesherConfig = field(default_factory=MesherConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    submaps: SubmapConfig = field(default_factory=SubmapConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 

@@ -48,6 +48,7 @@ class ScanUpdate:
     hits: int  # valid hits ingested
     rays: int  # rays drawn for training
     share: float = 1.0  # of the scan's rays ingested (below 1: thinned)
+    origin: np.ndarray | None = None  # (3,) the sensor's position (m)
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -124,7 +125,7 @@ class Ingestor:
         clock.tick("normals")
         samples = sample_rays(drawn, origin, sc, self.rng, incidence)
         clock.tick("samples")
-        return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), share, clock.seconds)
+        return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), share, origin, clock.seconds)
 
     def memory_bytes(self) -> int:
         """Bytes of the hit map (points, keys, normal estimates) and its KD-tree's points."""

@@ -36,6 +36,7 @@ from .ingest import ScanUpdate
 from .mesher import Mesher
 from .refine import refine_mesh
 from .sampling import SURFACE
+from .submaps import RegionalField, Submaps
 from .trainer import Trainer
 
 
@@ -71,6 +72,7 @@ class Mapper:
         self.trainer = Trainer(cfg, field)
         self.front = front if front is not None else FrontEnd(cfg, use_odometry)
         self.mesher = Mesher(cfg.mesher)
+        self.submaps = Submaps(cfg)
         self._display: Mesher | None = None  # a coarser mesher for the node's live mesh
         self.poses: list[tuple[float, np.ndarray]] = []  # (stamp s, T_world_lidar)
         self._mesh_lock = threading.Lock()
@@ -109,6 +111,8 @@ class Mapper:
         device = octree.device_
         seconds = update.seconds
         with self.lock:
+            t_in = time.perf_counter()
+            self.submaps.follow(self.trainer, update)
             t0 = time.perf_counter()
             octree.allocate_leaves(torch.from_numpy(update.leaves).to(device), unique=True)
             t1 = time.perf_counter()
@@ -120,8 +124,8 @@ class Mapper:
             self.trainer.replay.add(samples)
             self.trainer.scan_added(len(samples))
             t4 = time.perf_counter()
-        seconds.update(allocation=t1 - t0, seen_marks=t2 - t1, support=t3 - t2, replay_insert=t4 - t3)
-        seconds["apply"] = t4 - t0
+        seconds.update(regions=t0 - t_in, allocation=t1 - t0, seen_marks=t2 - t1, support=t3 - t2, replay_insert=t4 - t3)
+        seconds["apply"] = t4 - t_in
         return len(samples)
 
     def ingest(self, world_points: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:
@@ -185,7 +189,16 @@ class Mapper:
 
     def has_map(self) -> bool:
         """Whether anything was ingested (now or in the checkpoint this map continues)."""
-        return self.trainer.field.octree.num_leaves() > 0
+        return self.trainer.field.octree.num_leaves() > 0 or bool(self.submaps.swapped)
+
+    def regions(self) -> dict[str, int]:
+        """Regions in memory and on disk, swaps so far, and the bytes of the swapped ones' files."""
+        with self.lock:
+            return {**self.submaps.stats(), "disk_bytes": self.submaps.disk_bytes()}
+
+    def _whole(self, field):
+        """``field`` with the swapped regions (call under the lock): what a whole mesh is made of."""
+        return RegionalField(field, self.submaps.swapped, self.submaps.shift) if self.submaps.swapped else field
 
     def resume_pose(self) -> np.ndarray | None:
         """The last pose (4,4), where a continued map's odometry starts; None before any scan."""
@@ -220,9 +233,11 @@ class Mapper:
         with self._mesh_lock:
             if live:
                 with self.lock:
-                    mesh = self.mesher.full_mesh(self.trainer.field)
+                    mesh = self.mesher.full_mesh(self._whole(self.trainer.field))
             else:
-                mesh = self.mesher.full_mesh(self.snapshot())
+                with self.lock:
+                    field = self._whole(self.snapshot())
+                mesh = self.mesher.full_mesh(field)
         return self.refine(mesh) if refine else mesh
 
     def snapshot(self):
@@ -235,8 +250,10 @@ class Mapper:
         with self._mesh_lock:
             if live:
                 with self.lock:
-                    return self.mesher.estimate_seconds(self.trainer.field)
-            return self.mesher.estimate_seconds(self.snapshot())
+                    return self.mesher.estimate_seconds(self._whole(self.trainer.field))
+            with self.lock:
+                field = self._whole(self.snapshot())
+            return self.mesher.estimate_seconds(field)
 
     # ------------------------------------------------------------------ files
     def save_mesh(self, path: str | Path, refine: bool = True, live: bool = False) -> trimesh.Trimesh:
@@ -256,7 +273,7 @@ class Mapper:
         with self.lock:
             state = {"config": to_flat(self.cfg), "field": self.trainer.field.state(),
                      "trainer": self.trainer.state(), "ingest": _tensors(self.front.state()),
-                     "poses": [(s, p.tolist()) for s, p in self.poses]}
+                     "poses": [(s, p.tolist()) for s, p in self.poses], "submaps": self.submaps.state()}
         atomic.write_with(path, lambda handle: torch.save(state, handle))
 
     @classmethod
@@ -270,7 +287,7 @@ class Mapper:
             # (numpy arrays, as maps saved before their hit map was stored as tensors hold, are
             # plain data too)
             with torch.serialization.safe_globals(_NUMPY_ARRAYS):
-                state = torch.load(path, map_location="cpu", weights_only=True)
+                state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
         except pickle.UnpicklingError as exc:
             found = [line.strip() for line in str(exc).splitlines() if "Unsupported global" in line]
             if not found:  # not a pickle at all
@@ -297,6 +314,11 @@ class Mapper:
         cfg.octree, cfg.decoder = saved.octree, saved.decoder
         field = NeuralSDF.from_state(state["field"], pick_device(cfg.trainer.device))
         mapper = cls(cfg, use_odometry, field, front)
+        regions = state.get("submaps")
+        if regions:  # the regions keep the size they were cut with
+            mapper.submaps = Submaps(cfg, shift=int(regions["shift"]))
+            mapper.submaps.load_state(regions)
+        mapper.submaps.track(field.octree)
         trainer_state = state.get("trainer")
         if trainer_state is not None:
             mapper.trainer.load_state(trainer_state)

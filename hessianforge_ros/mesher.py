@@ -24,6 +24,7 @@ from skimage.measure import marching_cubes
 
 from .config import MesherConfig
 from .field import NeuralSDF
+from . import morton
 from .morton import sorted_unique
 from .voxels import CellKeys
 
@@ -195,7 +196,10 @@ class Mesher:
     def full_mesh(self, field: NeuralSDF) -> trimesh.Trimesh:
         """Re-mesh every allocated block (refreshes the cache) and return the whole map's mesh."""
         self.cache = {}  # not two whole caches at once
-        self.cache = self.mesh_blocks(field, self.blocks(field))
+        blocks = self.blocks(field)
+        # in Morton order, so that consecutive groups lie close (a field of swapped regions loads
+        # each a few times, not once per group)
+        self.cache = self.mesh_blocks(field, blocks[np.argsort(morton.encode_array(blocks), kind="stable")])
         return self._assemble()
 
     def update(self, field: NeuralSDF, center) -> trimesh.Trimesh:

@@ -320,6 +320,97 @@ class FeatureOctree(nn.Module):
             tree._leaf_rows[:, level] = tree.corners[level].find(codes)[0].view(m, 8).to(torch.int32)
         return tree
 
+    # ------------------------------------------------------------------ parts of the map
+    def leaf_ids(self, codes: torch.Tensor) -> torch.Tensor:
+        """The ids (K,) of the allocated leaves among Morton ``codes`` (M,)."""
+        ids, found = self.leaves.find(codes.to(self.device_))
+        return ids[found]
+
+    def part_state(self, ids: torch.Tensor, seen: torch.Tensor) -> tuple[dict, list[torch.Tensor]]:
+        """The leaves ``ids`` (K,) as an octree of their own (a ``state``: their corners' features
+        copied, shared corners included) with the seen-free codes ``seen`` (S,); and per level
+        the rows (C_n,) of this octree that its corner rows came from."""
+        codes, order = torch.sort(self.leaves.keys[self._id_positions(ids)])
+        ids = ids[order] if ids.numel() else ids
+        out = {"cfg": self.cfg.__dict__.copy(), "leaves": codes, "leaf_support": self._support[ids].clone(),
+               "seen_leaves": seen.clone(), "corner_keys": [], "corner_rows": [], "features": []}
+        sources = []
+        for level, table in enumerate(self.corners):
+            rows = morton.unique(self._leaf_rows[ids, level].reshape(-1).long())
+            keys = table.keys[self._row_positions(level, rows)]
+            by_key = torch.argsort(keys)
+            out["corner_keys"].append(keys[by_key])
+            out["corner_rows"].append(by_key)  # the part's row j holds this octree's rows[j]
+            out["features"].append(self.features[level].detach()[rows].clone())
+            sources.append(rows)
+        return out, sources
+
+    def drop(self, ids: torch.Tensor, seen: torch.Tensor) -> list[torch.Tensor]:
+        """Free the leaves ``ids`` (K,), the corners no other leaf uses and the seen-free codes
+        ``seen`` (S,). Leaf ids and feature rows are renumbered in their order; returns per level
+        the old rows (ascending) kept, row i of the new matrix being old row ``kept[i]``."""
+        n = len(self.leaves)
+        gone = torch.zeros(n, dtype=torch.bool, device=self.device_)
+        gone[ids] = True
+        keys, values = self.leaves.keys, self.leaves.values
+        new_id = torch.cumsum(~gone, 0) - 1
+        stays = ~gone[values]
+        self.leaves.replace(keys[stays], new_id[values[stays]])
+        kept_ids = torch.nonzero(~gone).squeeze(1)
+        self._support = self._support[kept_ids].clone()
+        leaf_rows = self._leaf_rows[kept_ids].long()
+        kept_rows = []
+        for level, table in enumerate(self.corners):
+            used = torch.zeros(self.counts[level], dtype=torch.bool, device=self.device_)
+            used[leaf_rows[:, level].reshape(-1)] = True
+            new_row = torch.cumsum(used, 0) - 1
+            t_keys, t_rows = table.keys, table.values
+            live = used[t_rows]
+            table.replace(t_keys[live], new_row[t_rows[live]])
+            leaf_rows[:, level] = new_row[leaf_rows[:, level]]
+            rows = torch.nonzero(used).squeeze(1)
+            self.features[level] = nn.Parameter(self.features[level].detach()[rows].clone())
+            self.counts[level] = int(rows.numel())
+            kept_rows.append(rows)
+        self._leaf_rows = leaf_rows.to(torch.int32)
+        if seen.numel():
+            s_keys = self.seen.keys
+            stay = ~torch.isin(s_keys, seen.to(self.device_))
+            self.seen.replace(s_keys[stay], torch.zeros_like(s_keys[stay]))
+        return kept_rows
+
+    def merge(self, part: dict) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Take back a part (``part_state``): its leaves allocated, their support added, its
+        seen-free codes marked; corners this octree lacked get the part's features, those it
+        has keep theirs. Returns per level (rows here, rows of the part) of the corners set."""
+        keys = part["leaves"].to(self.device_)
+        lacked = [~table.find(k.to(self.device_))[1] for table, k in zip(self.corners, part["corner_keys"])]
+        self.allocate_leaves(keys, unique=True)
+        self._support.index_add_(0, self.leaves.find(keys)[0], part["leaf_support"].to(self.device_))
+        self.add_seen_leaves(part["seen_leaves"].to(self.device_), unique=True)
+        out = []
+        with torch.no_grad():
+            for level, (table, missing) in enumerate(zip(self.corners, lacked)):
+                src = part["corner_rows"][level].to(self.device_)[missing]
+                rows = table.find(part["corner_keys"][level].to(self.device_)[missing])[0]
+                self.features[level][rows] = part["features"][level].to(self.device_)[src].to(
+                    self.features[level].dtype)
+                out.append((rows, src))
+        return out
+
+    def _id_positions(self, ids: torch.Tensor) -> torch.Tensor:
+        """Positions in ``leaves.keys`` of the leaves ``ids``."""
+        where = torch.empty(len(self.leaves), dtype=torch.int64, device=self.device_)
+        where[self.leaves.values] = torch.arange(len(self.leaves), device=self.device_)
+        return where[ids]
+
+    def _row_positions(self, level: int, rows: torch.Tensor) -> torch.Tensor:
+        """Positions in ``corners[level].keys`` of the corners of feature ``rows``."""
+        table = self.corners[level]
+        where = torch.empty(self.counts[level], dtype=torch.int64, device=self.device_)
+        where[table.values] = torch.arange(len(table), device=self.device_)
+        return where[rows]
+
     def copy(self) -> "FeatureOctree":
         """An independent copy (features without gradients), cheaper than a state round trip."""
         twin = FeatureOctree(self.cfg, self.device_)

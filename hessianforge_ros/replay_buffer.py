@@ -126,6 +126,19 @@ class ReplayBuffer:
         # of a cell rank after all it ever held
         self.rows, self.dead = int(keep.numel()), 0
 
+    def drop_where(self, where) -> int:
+        """Remove every row whose point ``where`` (callable: (R,3) -> (R,) bool) picks, alive or
+        not (their part of the map was freed); returns how many alive ones went."""
+        index = torch.arange(self.rows, device=self.device)
+        gone = where(self._points[: self.rows])
+        alive = self._alive(index)
+        keep = torch.nonzero(~gone).squeeze(1)
+        removed = int((alive & gone).sum())
+        self._points, self._labels = self._points[keep], self._labels[keep]
+        self._kind, self._cell_ids, self._rank = self._kind[keep], self._cell_ids[keep], self._rank[keep]
+        self.rows, self.dead = int(keep.numel()), int((~alive[keep]).sum())
+        return removed
+
     def draw(self, n: int, generator: torch.Generator | None = None, recent: int = 0) -> Samples:
         """n samples drawn uniformly with replacement from those kept (empty when none are), or
         from the last ``recent`` rows added when ``recent`` > 0."""

@@ -73,6 +73,25 @@ class RowAdam:
             m[g.rows], v[g.rows] = m_rows, v_rows
             p[g.rows] = g.values - self.lr * (m_rows / c1) / ((v_rows / c2).sqrt() + self.eps)
 
+    def rows(self, level: int, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Copies of the moments (first, second) of ``rows`` (K,) of ``level`` (None before any step)."""
+        if self.exp_avg[level] is None:
+            return None
+        return self.exp_avg[level][rows].clone(), self.exp_avg_sq[level][rows].clone()
+
+    def keep(self, level: int, rows: torch.Tensor) -> None:
+        """Keep only the moments of ``rows`` (K,) of ``level``, renumbered in their order (the
+        octree freed the others: ``FeatureOctree.drop``)."""
+        if self.exp_avg[level] is not None:
+            self.exp_avg[level] = self.exp_avg[level][rows].clone()
+            self.exp_avg_sq[level] = self.exp_avg_sq[level][rows].clone()
+
+    def set_rows(self, level: int, rows: torch.Tensor, moments: tuple[torch.Tensor, torch.Tensor],
+                 like: torch.Tensor) -> None:
+        """Set the moments of ``rows`` (K,) of ``level``, whose feature matrix is ``like``."""
+        m, v = self._moments(level, like)
+        m[rows], v[rows] = moments[0].to(m.device), moments[1].to(v.device)
+
     def state(self, counts: list[int]) -> list[dict | None]:
         """Per level, the moments of the ``counts`` rows in use and the step count (the layout of
         ``torch.optim.Adam``'s state, which checkpoints have always held)."""

@@ -1,0 +1,170 @@
+"""Regions of the map swapped to disk and back: nothing of the field, Adam or the mesh is lost."""
+import numpy as np
+import pytest
+import torch
+
+from hessianforge_ros import morton
+from hessianforge_ros.mapper import Mapper
+from hessianforge_ros.simulation import analytic as scenes
+from test_training import TRAJECTORY, small_config
+
+REGION = {"submaps.region_size": 3.0, "submaps.keep_radius": 0.0}  # 3.2 m regions (0.2 m leaves)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A mapper after three scans and a few steps, and the exact surface it saw (M,3)."""
+    mapper = Mapper(small_config(**REGION, **{"trainer.steps_per_scan": 10}), use_odometry=False)
+    rng = np.random.default_rng(0)
+    exact = []
+    for origin in TRAJECTORY[:3]:
+        noisy, surface = scenes.scan(origin, noise=0.02, rng=rng, max_range=8.0)
+        mapper.integrate(noisy, origin)
+        exact.append(surface)
+    return mapper, np.concatenate(exact)[::7]
+
+
+def corner_state(mapper):
+    """{level: {corner code: (feature, first moment, second moment)}} of the whole octree."""
+    octree, adam = mapper.trainer.field.octree, mapper.trainer.feature_optimizer
+    out = {}
+    for level, table in enumerate(octree.corners):
+        rows = table.values
+        out[level] = dict(zip(table.keys.tolist(), zip(octree.features[level].detach()[rows],
+                                                       adam.exp_avg[level][rows], adam.exp_avg_sq[level][rows])))
+    return out
+
+
+def busiest_region(mapper):
+    sub = mapper.submaps
+    keys = mapper.trainer.field.octree.leaves.keys.numpy() >> (3 * sub.shift)
+    values, counts = np.unique(keys, return_counts=True)
+    return int(values[np.argmax(counts)])
+
+
+def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(trained, tmp_path):
+    mapper, exact = trained
+    mapper.submaps._folder = tmp_path
+    sub, octree, tr = mapper.submaps, mapper.trainer.field.octree, mapper.trainer
+    sub.resident = set(int(k) for k in sub.keys(octree.leaves.keys))
+    key = busiest_region(mapper)
+    points = torch.from_numpy(exact.astype(np.float32))
+    in_region = (octree.leaf_codes(points) >> (3 * sub.shift)) == key
+    before_sdf, before_inside = mapper.trainer.field.query(points)
+    before = corner_state(mapper)
+    leaves, seen = octree.leaves.keys.clone(), octree.seen.keys.clone()
+    support = octree.support(points)
+    replay_before = len(tr.replay)
+
+    sub.swap_out(tr, key)
+    assert sub.swapped and (tmp_path / f"region-{key}.pt").exists()
+    assert octree.num_leaves() < leaves.numel()
+    assert not ((octree.leaves.keys >> (3 * sub.shift)) == key).any()
+    assert len(tr.replay) < replay_before
+    # the rest of the map answers as before, the region no more
+    sdf, inside = mapper.trainer.field.query(points)
+    assert not inside[in_region].any()
+    assert torch.equal(inside[~in_region], before_inside[~in_region])
+    assert torch.allclose(sdf[~in_region & inside], before_sdf[~in_region & inside])
+
+    sub.swap_in(tr, key)
+    assert torch.equal(octree.leaves.keys, leaves) and torch.equal(octree.seen.keys, seen)
+    assert torch.equal(octree.support(points), support)
+    sdf, inside = mapper.trainer.field.query(points)
+    assert torch.equal(inside, before_inside)
+    assert torch.allclose(sdf[inside], before_sdf[inside])
+    after = corner_state(mapper)
+    for level in before:
+        assert after[level].keys() == before[level].keys()
+        for code, values in before[level].items():
+            assert all(torch.equal(a, b) for a, b in zip(after[level][code], values))
+    mapper.train(3)  # the renumbered rows train on
+    assert np.isfinite(mapper.stats.last_losses["total"])
+
+
+def test_corners_trained_while_their_region_was_out_keep_their_new_values(trained, tmp_path):
+    mapper, _ = trained
+    mapper.submaps._folder = tmp_path
+    sub, octree, tr = mapper.submaps, mapper.trainer.field.octree, mapper.trainer
+    key = busiest_region(mapper)
+    sub.swap_out(tr, key)
+    # a corner the region shares with resident leaves is trained on; swapping in keeps it
+    level = octree.levels - 1
+    with torch.no_grad():
+        octree.features[level][:] += 1.0
+    moved = dict(zip(octree.corners[level].keys.tolist(), octree.features[level].detach()[octree.corners[level].values]))
+    sub.swap_in(tr, key)
+    table = octree.corners[level]
+    now = dict(zip(table.keys.tolist(), octree.features[level].detach()[table.values]))
+    assert all(torch.equal(now[code], value) for code, value in moved.items())
+    with torch.no_grad():
+        octree.features[level][:] -= 1.0
+
+
+def test_follow_swaps_out_far_regions_and_a_scan_reaching_one_loads_it(tmp_path):
+    cfg = small_config(**{**REGION, "submaps.keep_radius": 9.0, "submaps.folder": str(tmp_path),
+                          "sampling.max_range": 8.0, "trainer.steps_per_scan": 2})
+    mapper = Mapper(cfg, use_odometry=False)
+    assert mapper.submaps.radius == pytest.approx(8.0 + 1.6)  # at least the reach + half a region
+    rng = np.random.default_rng(1)
+    first = mapper.ingest(scenes.scan(TRAJECTORY[0], noise=0.02, rng=rng, max_range=8.0)[0], TRAJECTORY[0])
+    leaves = mapper.trainer.field.octree.num_leaves()
+    far = TRAJECTORY[0] + np.array([40.0, 0.0, 0.0])  # an empty scan from far away
+    mapper.apply(type(first)(first.leaves[:0], first.seen[:0], first.samples.select(torch.zeros(
+        len(first.samples), dtype=torch.bool)), 0, 0, origin=far))
+    assert mapper.trainer.field.octree.num_leaves() == 0 and mapper.submaps.swapped
+    assert mapper.has_map()
+    mapper.apply(first)  # the first scan again: its regions come back
+    assert mapper.trainer.field.octree.num_leaves() == leaves and not mapper.submaps.swapped
+    assert mapper.regions()["swaps_in"] == mapper.regions()["swaps_out"] > 0
+
+
+def test_the_whole_mesh_and_a_checkpoint_include_swapped_regions(trained, tmp_path):
+    mapper, _ = trained
+    mapper.submaps._folder = tmp_path
+    whole = mapper.full_mesh(refine=False, live=True)
+    sub, tr = mapper.submaps, mapper.trainer
+    sub.resident = set(int(k) for k in sub.keys(tr.field.octree.leaves.keys))
+    for key in list(sub.resident)[::2]:
+        sub.swap_out(tr, key)
+    assert sub.swapped
+    split = mapper.full_mesh(refine=False, live=True)
+    assert len(split.faces) == len(whole.faces)
+    assert np.allclose(np.sort(split.vertices, axis=0), np.sort(whole.vertices, axis=0), atol=1e-5)
+    # swapped regions answer with the decoder they left with, whatever the live one does after
+    view = mapper._whole(tr.field)
+    points = torch.from_numpy(whole.vertices.astype(np.float32))
+    out = torch.from_numpy(np.isin((tr.field.octree.leaf_codes(points) >> (3 * sub.shift)).numpy(),
+                                   list(sub.swapped)))
+    before = view.query(points)[0]
+    with torch.no_grad():
+        saved = [p.clone() for p in tr.field.decoder.parameters()]
+        for p in tr.field.decoder.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    after = view.query(points)[0]
+    assert torch.equal(after[out], before[out]) and not torch.allclose(after[~out], before[~out])
+    with torch.no_grad():
+        for p, value in zip(tr.field.decoder.parameters(), saved):
+            p.copy_(value)
+
+    mapper.save_checkpoint(tmp_path / "map.pt")
+    restored = Mapper.from_checkpoint(tmp_path / "map.pt", use_odometry=False)
+    assert set(restored.submaps.swapped) == set(sub.swapped)
+    assert restored.submaps.resident == sub.resident
+    again = restored.full_mesh(refine=False, live=True)
+    assert len(again.faces) == len(whole.faces)
+    for key in list(restored.submaps.swapped):
+        restored.submaps.swap_in(restored.trainer, key)
+    for key in list(sub.swapped):
+        sub.swap_in(tr, key)
+    assert torch.equal(restored.trainer.field.octree.leaves.keys, tr.field.octree.leaves.keys)
+
+
+def test_region_keys_are_leaf_codes_shifted_and_boxes_hold_their_leaves(trained):
+    mapper, _ = trained
+    sub, octree = mapper.submaps, mapper.trainer.field.octree
+    assert sub.edge == pytest.approx(3.2)
+    keys = octree.leaves.keys.numpy() >> (3 * sub.shift)
+    lo, hi = sub.boxes(keys)
+    centres = (morton.decode_array(octree.leaves.keys.numpy()) + 0.5) * octree.leaf_size
+    assert np.all((centres >= lo) & (centres <= hi))
