@@ -124,20 +124,24 @@ def run_map(cfg, km: float, seed: int, out: Path) -> dict:
         if k % MAP_SAMPLE_EVERY and k != count - 1:
             return
         parts = {name: b / 2**20 for name, b in mapper.memory().items()}
+        regions = mapper.regions()
+        regions["disk_mb"] = regions.pop("disk_bytes") / 2**20
         own = rss_mb(os.getpid())
         rows.append({"scan": k, "km": trajectory.driven(s.stamp) / 1000.0,
                      "leaves": mapper.trainer.field.octree.num_leaves(),
-                     "rss_mb": own, "front_end_rss_mb": tree_rss_mb(os.getpid()) - own, **parts})
+                     "rss_mb": own, "peak_mb": rss_mb(os.getpid(), "VmHWM"),
+                     "front_end_rss_mb": tree_rss_mb(os.getpid()) - own, **parts, **regions})
         atomic.write_text(out / "map_rows.json", json.dumps(rows))  # kept if the run dies
 
     started = time.perf_counter()
     result = map_sequence(cfg, (sweep(k) for k in range(count)), total=count, final_steps=0,
                           on_scan=sample, source="bench drive")
     drive_s = time.perf_counter() - started
-    before_save = rss_mb(os.getpid(), "VmHWM")
+    before_save = rows[-1]["peak_mb"]  # at the last scan, before the whole mesh
     t0 = time.perf_counter()
     atomic.export_mesh(result.mesh, out / "map_mesh.ply")
     return {"rows": rows, "scans": count, "drive_s": drive_s, "peak_rss_drive_mb": before_save,
+            "region_edge": result.mapper.submaps.edge,
             "peak_rss_with_mesh_mb": rss_mb(os.getpid(), "VmHWM"), "mesh_faces": int(len(result.mesh.faces)),
             "save_s": time.perf_counter() - t0 + result.timing.get("meshing_s", 0.0)}
 
@@ -234,13 +238,18 @@ def report(result: dict) -> str:
     lines = [f"# Memory on a {km:g} km drive, out and back ({LIDAR.beams}-beam LiDAR at 10 Hz)", ""]
     if "map" in result:
         m = result["map"]
-        parts = ["rss_mb", "front_end_rss_mb", "octree", "adam", "replay", "hit_map", "mesh_cache", "poses"]
+        parts = ["rss_mb", "front_end_rss_mb", "octree", "adam", "replay", "hit_map", "mesh_cache", "poses",
+                 "disk_mb"]
         lines += [f"`map` engine: {m['scans']} scans in {m['drive_s']:.0f} s; peak resident "
                   f"{m['peak_rss_drive_mb']:.0f} MB driving, {m['peak_rss_with_mesh_mb']:.0f} MB with the "
                   f"whole mesh ({m['mesh_faces']} faces) saved", "",
                   "| km | leaves | " + " | ".join(parts) + " |", "|" + "---:|" * (len(parts) + 2)]
         for r in m["rows"]:
             lines.append(f"| {r['km']:.2f} | {r['leaves']} | " + " | ".join(f"{r[p]:.1f}" for p in parts) + " |")
+        last = m["rows"][-1] if m["rows"] else {}
+        lines += ["", f"regions (of {m.get('region_edge', 0):.1f} m): {last.get('regions_resident', 0)} in memory, "
+                      f"{last.get('regions_swapped', 0)} on disk at the end; {last.get('swaps_out', 0)} swapped "
+                      f"out, {last.get('swaps_in', 0)} back in"]
         lines += ["", "| MB per km | out | back |", "|---|---:|---:|"]
         for p in parts + ["leaves"]:
             o, b = growth(m["rows"], p, half)

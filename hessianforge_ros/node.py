@@ -257,6 +257,7 @@ class MapperNode(MapFiles, Node):
 
     def status_line(self) -> str:
         memory = self.mapper.memory()
+        regions = self.mapper.regions()
         stats = self.mapper.stats
         vertices, faces = self.mesh_size
         return (f"status: scans {self.received} received, {self.ingested} ingested ({self.thinned} "
@@ -264,7 +265,8 @@ class MapperNode(MapFiles, Node):
                 f"{self.front.in_flight + self.training.pending} in flight | front end {1e3 * self.front_seconds:.0f} ms a scan, "
                 f"share {self.pacer.share:.2f} | training {stats.steps_per_second():.1f} steps/s, "
                 f"{stats.steps} steps | memory {sum(memory.values()) / 2**20:.1f} MB (octree "
-                f"{memory['octree'] / 2**20:.1f} MB) | mesh {vertices} vertices, {faces} faces")
+                f"{memory['octree'] / 2**20:.1f} MB; regions {regions['regions_resident']} in it, "
+                f"{regions['regions_swapped']} on disk) | mesh {vertices} vertices, {faces} faces")
 
     def log_status(self) -> None:
         try:
