@@ -30,7 +30,7 @@ help:
 	@echo "make bench     the speed benchmarks (print tables, write JSON under out/bench)"
 	@echo "make bench-online   the node on a street replayed at 10 Hz against the same scans mapped offline"
 	@echo "make bench-quality  the reconstruction-quality table (ablation rows and baselines)"
-	@echo "make bench-memory   memory per part and per km on a 2 km drive, through map and the node"
+	@echo "make bench-memory   memory per part and per km on a 4 km drive, through map and the node"
 	@echo "make soak           the node fed 30 minutes at 10 Hz (15 laps of a 500 m street)"
 
 $(STAMP): requirements.txt
@@ -87,7 +87,7 @@ bench-quality: build $(BENCH_STAMP)
 	  --params params/offline_cpu.yaml --jobs 2
 
 bench-memory: build
-	$(IN_ENV) python bench/bench_memory.py --km 2 --out out/bench_memory
+	$(IN_ENV) python bench/bench_memory.py --km 4 --out out/bench_memory
 
 soak: build
 	$(IN_ENV) python bench/bench_memory.py --km 1 --laps 15 --skip-map --out out/soak

@@ -11,6 +11,7 @@ EXECUTABLES = {
     "replay": "hessianforge_ros.tools.replay:main",
     "map": "hessianforge_ros.tools.map:main",
     "evaluate": "hessianforge_ros.tools.evaluate:main",
+    "mesh": "hessianforge_ros.tools.mesh:main",
 }
 
 setup(

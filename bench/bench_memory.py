@@ -1,6 +1,6 @@
 """Memory on a long drive: does it grow with the surface mapped, or with the time driven?
 
-    python bench/bench_memory.py [--km 2] [--laps 1] [--out DIR] [--skip-map] [--skip-node] [--params FILE]
+    python bench/bench_memory.py [--km 4] [--laps 1] [--out DIR] [--skip-map] [--skip-node] [--params FILE]
 
 Run it in the built environment. A simulated street is driven out and back (``--km`` in all, half
 each way: the way back sees no new surface, so whatever grows on it grows with time), by a 32-beam
@@ -8,8 +8,9 @@ LiDAR at 10 Hz, 2 cm range noise, speed easing in and out at the ends (up to ~13
 
 1. ``map``'s engine (``pipeline.map_sequence``, KISS-ICP poses, the front-end process) with cheap
    training: every 100 scans the resident memory of the process and its front end, and the bytes
-   of each part (octree features, Adam's moments, replay buffer, hit map, mesh cache, poses), with
-   the km driven and the octree's leaves (the surface); then the peak while the whole mesh is saved.
+   of each part (octree features, Adam's moments, replay buffer, hit map, mesh cache, poses), the
+   regions in memory and on disk (``submaps``), with the km driven and the octree's leaves in
+   memory; then the peak while the whole mesh is saved.
 2. The installed node, fed the same scans live at 10 Hz over DDS, its mesh subscribed (so it
    meshes), ``--laps`` times over (a soak: the same street again and again, the map no longer
    growing): every 10 s its resident memory (node and front end), its thread count and its
@@ -303,7 +304,7 @@ def plot(result: dict, path: Path) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--km", type=float, default=2.0, help="length of the drive, out and back (km)")
+    parser.add_argument("--km", type=float, default=4.0, help="length of the drive, out and back (km)")
     parser.add_argument("--laps", type=int, default=1, help="drives of the node over the same street (a soak)")
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--out", type=Path, default=Path("out/bench_memory"))

@@ -234,6 +234,9 @@ class NodeConfig:
     output_dir: str = _f("out", "where save_mesh / save_map / shutdown write files")
     map_file: str = _f("", "checkpoint to continue mapping from (empty: start fresh)")
     save_on_shutdown: bool = _f(True, "save mesh and poses on SIGINT/SIGTERM")
+    shutdown_save: str = _f("auto", "what the shutdown saves beside poses: mesh (mesh.ply, however long "
+                            "it takes), map (map.pt, to mesh later with the mesh tool), auto (the mesh "
+                            "when it fits shutdown_timeout, else the map)", choices=["auto", "mesh", "map"])
 
 
 @dataclass

@@ -27,7 +27,7 @@ import torch
 import trimesh
 
 from . import atomic
-from .config import MapperConfig, config_from_flat, to_flat
+from .config import ConfigError, MapperConfig, config_from_flat, to_flat
 from .datasets.kitti import write_poses_kitti
 from .device import pick_device
 from .field import NeuralSDF
@@ -192,7 +192,8 @@ class Mapper:
         return self.trainer.field.octree.num_leaves() > 0 or bool(self.submaps.swapped)
 
     def regions(self) -> dict[str, int]:
-        """Regions in memory and on disk, swaps so far, and the bytes of the swapped ones' files."""
+        """Regions in memory and on disk, swaps so far (and failed: ``submaps.last_error`` says
+        why), and the bytes of the swapped ones' files."""
         with self.lock:
             return {**self.submaps.stats(), "disk_bytes": self.submaps.disk_bytes()}
 
@@ -205,6 +206,18 @@ class Mapper:
         return self.poses[-1][1].copy() if self.poses else None
 
     # ------------------------------------------------------------------ meshes
+    def set_output(self, overrides: dict) -> None:
+        """Change settings of the mesher and the refinement (``mesher.*``, ``refine.*`` keys);
+        others raise ConfigError (they shape the map)."""
+        other = [key for key in overrides if key.split(".")[0] not in ("mesher", "refine")]
+        if other:
+            raise ConfigError(f"{', '.join(other)}: only mesher.* and refine.* settings apply to a "
+                              f"saved map's mesh")
+        if overrides:
+            self.cfg = config_from_flat({**to_flat(self.cfg), **overrides})
+            with self._mesh_lock:
+                self.mesher, self._display = Mesher(self.cfg.mesher), None
+
     def refine(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
         if not self.cfg.refine.enabled or len(mesh.faces) == 0:
             return mesh
@@ -226,18 +239,19 @@ class Mapper:
             mesh = mesher.update(snapshot, center)
         return self.refine(mesh) if refine else mesh
 
-    def full_mesh(self, refine: bool = True, live: bool = False) -> trimesh.Trimesh:
+    def full_mesh(self, refine: bool = True, live: bool = False, progress=None) -> trimesh.Trimesh:
         """The whole map at full resolution (also refreshes the local cache). ``live``: mesh the
         field itself, under the training lock, rather than a frozen copy of it (for when training
-        is over: a copy of a large map's octree is gigabytes)."""
+        is over: a copy of a large map's octree is gigabytes). ``progress(done, total)`` is
+        called as blocks are meshed."""
         with self._mesh_lock:
             if live:
                 with self.lock:
-                    mesh = self.mesher.full_mesh(self._whole(self.trainer.field))
+                    mesh = self.mesher.full_mesh(self._whole(self.trainer.field), progress)
             else:
                 with self.lock:
                     field = self._whole(self.snapshot())
-                mesh = self.mesher.full_mesh(field)
+                mesh = self.mesher.full_mesh(field, progress)
         return self.refine(mesh) if refine else mesh
 
     def snapshot(self):
@@ -256,9 +270,10 @@ class Mapper:
             return self.mesher.estimate_seconds(field)
 
     # ------------------------------------------------------------------ files
-    def save_mesh(self, path: str | Path, refine: bool = True, live: bool = False) -> trimesh.Trimesh:
+    def save_mesh(self, path: str | Path, refine: bool = True, live: bool = False,
+                  progress=None) -> trimesh.Trimesh:
         """``full_mesh`` written atomically to ``path``; returns it."""
-        mesh = self.full_mesh(refine, live)
+        mesh = self.full_mesh(refine, live, progress)
         atomic.export_mesh(mesh, path)
         return mesh
 

@@ -101,13 +101,13 @@ class Mesher:
         return ((idx.reshape(-1, 3) + block * self.cells) * self.res).astype(np.float32)
 
     # ------------------------------------------------------------------ meshing
-    def mesh_blocks(self, field: NeuralSDF, blocks: np.ndarray) -> dict:
+    def mesh_blocks(self, field: NeuralSDF, blocks: np.ndarray, progress=None) -> dict:
         """Mesh the given blocks -> {block key: (vertices (V,3) m, faces (F,3))} (empty blocks omitted).
 
         The masks come first, from one octree lookup per grid point; the field is evaluated only
         at the corners of candidate cells (all 8 corners fitted, one in a leaf seen free), the
         only cells whose triangles are kept: on a street map that is 56 % of the grid points
-        inside the map.
+        inside the map. ``progress(done, total)``, if given, is called after each group of blocks.
         """
         out = {}
         n, c = self.cells + 1, self.cells
@@ -133,6 +133,8 @@ class Mesher:
                 mesh = self._mesh_block(b, values, need, cand, free)
                 if mesh is not None:
                     out[tuple(int(v) for v in b)] = mesh
+            if progress is not None:
+                progress(g + len(group), len(blocks))
         return out
 
     def _mesh_block(self, block, values: np.ndarray, needed: np.ndarray, candidate: np.ndarray,
@@ -193,13 +195,15 @@ class Mesher:
             mesh.remove_unreferenced_vertices()
         return mesh
 
-    def full_mesh(self, field: NeuralSDF) -> trimesh.Trimesh:
-        """Re-mesh every allocated block (refreshes the cache) and return the whole map's mesh."""
+    def full_mesh(self, field: NeuralSDF, progress=None) -> trimesh.Trimesh:
+        """Re-mesh every allocated block (refreshes the cache) and return the whole map's mesh
+        (``progress`` as for ``mesh_blocks``)."""
         self.cache = {}  # not two whole caches at once
         blocks = self.blocks(field)
         # in Morton order, so that consecutive groups lie close (a field of swapped regions loads
         # each a few times, not once per group)
-        self.cache = self.mesh_blocks(field, blocks[np.argsort(morton.encode_array(blocks), kind="stable")])
+        order = np.argsort(morton.encode_array(blocks), kind="stable")
+        self.cache = self.mesh_blocks(field, blocks[order], progress)
         return self._assemble()
 
     def update(self, field: NeuralSDF, center) -> trimesh.Trimesh:

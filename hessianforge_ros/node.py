@@ -54,7 +54,8 @@ SIGINT / SIGTERM end the spin loop; within ``node.shutdown_timeout`` seconds the
 the front end are ingested, up to ``trainer.final_steps`` steps over the whole map settle the
 field (on every core; progress logged every ``node.status_period``; they end in time for the save,
 whose length is estimated by meshing a sample of the map), then (with ``node.save_on_shutdown``
-and something mapped) mesh.ply and poses.txt are written once and the process exits with status 0. A second
+and something mapped) mesh.ply and poses.txt are written once and the process exits with status 0
+(map.pt instead of mesh.ply when the mesh would not fit the timeout: ``node.shutdown_save``). A second
 signal cuts the final steps short; at any other time of the closing it is held back, so the save
 always happens (only SIGKILL stops it; files are written atomically: the old ones stay whole). Exit
 status 1 means a runtime failure (unreadable ``node.map_file``, the final save failed), 2 a bad
@@ -141,6 +142,7 @@ class MapperNode(MapFiles, Node):
         self._in_final_steps = False
         self.signals_held = 0  # stop signals while closing outside the final steps
         self._throttle = Throttle()
+        self._swap_errors_seen = 0  # region swap failures already warned of
         self._scan_lock = threading.Lock()
         self._save_lock = threading.Lock()
         self.pacer = Pacer(min_share=ncfg.min_share)
@@ -271,6 +273,10 @@ class MapperNode(MapFiles, Node):
     def log_status(self) -> None:
         try:
             self.get_logger().info(self.status_line())
+            submaps = self.mapper.submaps
+            if submaps.errors > self._swap_errors_seen:
+                self._swap_errors_seen = submaps.errors
+                self.warn("regions", f"{submaps.errors} region swap(s) failed; the last: {submaps.last_error}")
         except Exception as exc:
             self.warn("status", f"status failed: {type(exc).__name__}: {exc}")
 

@@ -14,6 +14,7 @@ from .runtime import available_cores
 from .workers import Throttle
 
 SAVE_MARGIN = 1.3  # the save's estimate (its meshing) widened for the refinement and the writing
+CHECKPOINT_BYTES_PER_S = 100e6  # a map file's writing pace assumed at shutdown (regions on disk are copied too)
 
 
 class NothingMapped(RuntimeError):
@@ -120,8 +121,9 @@ class MapFiles:
     def close(self) -> int:
         """Stop taking scans, ingest those in flight, settle the field and save it within
         ``node.shutdown_timeout`` (the final steps end in time for the save, whose length is
-        estimated by meshing a sample of the map; a save longer than the whole timeout still
-        runs to its end). Returns the exit status (0, or 1 when the final save failed)."""
+        estimated by meshing a sample of the map; ``node.shutdown_save``: the map file instead of
+        the mesh when the mesh would not fit; a save longer than the whole timeout still runs to
+        its end). Returns the exit status (0, or 1 when the final save failed)."""
         deadline = time.monotonic() + self.cfg.node.shutdown_timeout
         self._closing = True
         self.meshing.stop()  # waits for a meshing in progress
@@ -144,10 +146,23 @@ class MapFiles:
             return 0
         # training and the front end are done: the final steps and the save take every core
         torch.set_num_threads(available_cores())
-        save_s = SAVE_MARGIN * self.mapper.mesh_seconds(live=True)
-        self.final_steps(deadline - save_s, save_s)
+        mesh_s = SAVE_MARGIN * self.mapper.mesh_seconds(live=True)
+        map_bytes = sum(self.mapper.memory().values()) + self.mapper.regions()["disk_bytes"]
+        map_s = SAVE_MARGIN * map_bytes / CHECKPOINT_BYTES_PER_S
+        choice, left = self.cfg.node.shutdown_save, deadline - time.monotonic()
+        as_map = choice == "map" or (choice == "auto" and mesh_s > left and map_s < mesh_s)
+        if as_map:
+            if choice == "auto":
+                self.get_logger().warning(
+                    f"the whole mesh would take about {mesh_s:.0f} s, beyond the {max(0.0, left):.0f} s "
+                    f"left of node.shutdown_timeout: saving the map instead (about {map_s:.0f} s); "
+                    f"mesh it with: mesh {self.output_dir / 'map.pt'} --out mesh.ply")
+            self.final_steps(deadline - map_s, map_s)
+            saves = (lambda: self.save_map()[0], self.save_poses)
+        else:
+            self.final_steps(deadline - mesh_s, mesh_s)
+            saves = (lambda: self.save_mesh(live=True), self.save_poses)  # training is over: no copy
         failed = 0
-        saves = (lambda: self.save_mesh(live=True), self.save_poses)  # training is over: no copy of the field
         for save in saves:  # each file on its own: one failing keeps the other
             try:
                 save()

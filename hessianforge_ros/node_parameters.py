@@ -15,7 +15,7 @@ ROS_OWN_PREFIXES = ("qos_overrides.",)
 # settings that act at once when set at run time (the rest are read at start and read-only)
 LIVE_SETTINGS = frozenset({
     "node.mesh_period", "node.mesh_resolution", "node.min_share", "node.shutdown_timeout",
-    "node.save_on_shutdown", "node.position_covariance", "node.orientation_covariance", "node.publish_tf",
+    "node.save_on_shutdown", "node.shutdown_save", "node.position_covariance", "node.orientation_covariance", "node.publish_tf",
     "node.path_period", "node.path_spacing",
     "trainer.steps_per_scan", "trainer.final_steps", "refine.enabled", "refine.iterations",
     "refine.step", "refine.gate_scale", "refine.tolerance", "refine.feature_preserving",

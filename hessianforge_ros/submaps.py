@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import math
+import pickle
 import shutil
 import tempfile
 import weakref
@@ -35,6 +36,7 @@ from .config import MapperConfig
 from .field import NeuralSDF
 
 CACHED_REGIONS = 8  # swapped regions a RegionalField holds loaded at once
+RETRY_SCANS = 100  # scans after a failed swap before swapping is tried again
 
 
 def load_region(path: Path, mmap: bool = False) -> dict:
@@ -59,6 +61,8 @@ class Submaps:
         self.resident: set[int] = set()  # regions holding leaves in memory
         self.swaps_out = self.swaps_in = 0
         self.samples_dropped = 0  # replay samples of regions swapped out
+        self.errors, self.last_error = 0, ""  # swaps that failed, and why the last one did
+        self._scans, self._retry_at = 0, 0
 
     # ------------------------------------------------------------------ geometry
     def keys(self, leaf_codes) -> np.ndarray:
@@ -114,35 +118,68 @@ class Submaps:
         reached = np.union1d(self.keys(update.leaves), self.keys(update.seen))
         for key in reached:
             if int(key) in self.swapped:
-                self.swap_in(trainer, int(key))
+                try:
+                    self.swap_in(trainer, int(key))
+                except (OSError, RuntimeError, ValueError, KeyError, EOFError, pickle.UnpicklingError) as exc:
+                    # mapping goes on without it
+                    self._failed(f"region {int(key)} could not be loaded back from "
+                                 f"{self.swapped.pop(int(key))} and is lost: {type(exc).__name__}: {exc}")
         self.resident.update(int(k) for k in reached)
-        if update.origin is not None:
-            for key in self.far(np.asarray(update.origin, dtype=np.float64)):
-                self.swap_out(trainer, key)
+        self._scans += 1
+        if update.origin is not None and self._scans >= self._retry_at:
+            far = self.far(np.asarray(update.origin, dtype=np.float64))
+            if far:
+                try:
+                    self.swap_out(trainer, far)
+                except OSError as exc:  # kept in memory; tried again RETRY_SCANS later
+                    self._retry_at = self._scans + RETRY_SCANS
+                    self._failed(f"regions could not be written to {self.folder_name()}, they stay in "
+                                 f"memory: {exc}")
 
-    def swap_out(self, trainer, key: int) -> None:
-        """Write region ``key`` to disk and free it from the octree, Adam and the replay buffer."""
+    def _failed(self, message: str) -> None:
+        self.errors += 1
+        self.last_error = message
+
+    def folder_name(self) -> str:
+        return str(self._folder or self._folder_setting or "a temporary folder")
+
+    def swap_out(self, trainer, keys: list[int]) -> None:
+        """Write regions ``keys`` to disk, one file each, and free them from the octree, Adam and
+        the replay buffer (one renumbering for all: it copies the map's feature matrices). When
+        a file cannot be written, raises OSError and every region stays in memory."""
         octree = trainer.field.octree
-        lo, hi = self.code_range(key)
-        ids = _in_range(octree.leaves.keys, octree.leaves.values, lo, hi)
-        seen = _in_range(octree.seen.keys, octree.seen.keys, lo, hi)
-        part, sources = octree.part_state(ids, seen)
         adam = trainer.feature_optimizer
         decoder = {k: v.detach().clone() for k, v in trainer.field.decoder.state_dict().items()}
-        self.write(key, {"field": {"octree": part, "decoder": decoder,
-                                   "decoder_cfg": trainer.field.decoder_cfg.__dict__.copy()},
-                         "adam": [adam.rows(level, rows) for level, rows in enumerate(sources)]})
-        for level, rows in enumerate(octree.drop(ids, seen)):
+        all_ids, all_seen, written = [], [], []
+        try:
+            for key in keys:
+                lo, hi = self.code_range(key)
+                ids = _in_range(octree.leaves.keys, octree.leaves.values, lo, hi)
+                seen = _in_range(octree.seen.keys, octree.seen.keys, lo, hi)
+                part, sources = octree.part_state(ids, seen)
+                self.write(key, {"field": {"octree": part, "decoder": decoder,
+                                           "decoder_cfg": trainer.field.decoder_cfg.__dict__.copy()},
+                                 "adam": [adam.rows(level, rows) for level, rows in enumerate(sources)]})
+                written.append(key)
+                all_ids.append(ids)
+                all_seen.append(seen)
+        except OSError:
+            for key in written:
+                del self.swapped[key]
+            raise
+        for level, rows in enumerate(octree.drop(torch.cat(all_ids), torch.cat(all_seen))):
             adam.keep(level, rows)
+        gone = torch.tensor(sorted(keys), dtype=torch.int64)
         shift = 3 * self.shift
         self.samples_dropped += trainer.replay.drop_where(
-            lambda points: (octree.leaf_codes(points) >> shift) == key)
-        self.resident.discard(key)
-        self.swaps_out += 1
+            lambda points: torch.isin(octree.leaf_codes(points) >> shift, gone))
+        self.resident.difference_update(keys)
+        self.swaps_out += len(keys)
 
     def swap_in(self, trainer, key: int) -> None:
         """Load region ``key`` back into the octree and Adam (the file stays until overwritten)."""
-        state = load_region(self.swapped.pop(key))
+        state = load_region(self.swapped[key])
+        del self.swapped[key]
         octree = trainer.field.octree
         adam = trainer.feature_optimizer
         for level, (rows, src) in enumerate(octree.merge(state["field"]["octree"])):
@@ -176,7 +213,7 @@ class Submaps:
 
     def stats(self) -> dict[str, int]:
         return {"regions_resident": len(self.resident), "regions_swapped": len(self.swapped),
-                "swaps_out": self.swaps_out, "swaps_in": self.swaps_in}
+                "swaps_out": self.swaps_out, "swaps_in": self.swaps_in, "swap_errors": self.errors}
 
 
 def _in_range(keys: torch.Tensor, values: torch.Tensor, lo: int, hi: int) -> torch.Tensor:

@@ -28,7 +28,7 @@ from hessianforge_ros.workers import Throttle
 REPO = Path(__file__).resolve().parent.parent
 INSTALL = REPO / "install" / "hessianforge_ros"
 PACKAGE = "hessianforge_ros"
-EXECUTABLES = ("mapper", "simulate", "convert", "replay", "map", "evaluate")
+EXECUTABLES = ("mapper", "simulate", "convert", "replay", "map", "evaluate", "mesh")
 STATUS = re.compile(r"status: scans (\d+) received, (\d+) ingested \((\d+) thinned\), (\d+) dropped, "
                     r"(\d+) malformed, (\d+) failed, (\d+) in flight")
 

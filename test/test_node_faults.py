@@ -169,11 +169,56 @@ def test_a_stop_signal_leads_to_a_saved_map_within_the_shutdown_timeout_whatever
         elapsed = time.monotonic() - signalled
         text = run.text()
     assert code == 0, text
-    assert (out_dir / "mesh.ply").is_file() and (out_dir / "poses.txt").is_file(), text
+    # the mesh, or the map where the mesh would not have fitted the timeout (said in the log)
+    saved = "mesh.ply" if "saving the map instead" not in text else "map.pt"
+    assert (out_dir / saved).is_file() and (out_dir / "poses.txt").is_file(), text
     save_s = float(re.search(r"the save takes about (\d+) s", text).group(1))
     # the bound: the timeout, or the save alone where that is longer (estimated to the second),
     # plus the process's own exit (ROS, the front-end process)
     assert elapsed < max(timeout, save_s + 1.0) + 10.0, (elapsed, text)
+
+
+@pytest.mark.ros
+def test_a_map_saved_at_shutdown_instead_of_its_mesh_is_meshed_by_the_mesh_tool(prefix, tmp_path, monkeypatch):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from hessianforge_ros.metrics import load_mesh
+    from msg_adapters.point_cloud2 import to_point_cloud2
+
+    mesh, trajectory, lidar = _street()
+    scans = _scans(mesh, trajectory, lidar)[:6]
+    out_dir = tmp_path / "out"
+    settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "node.shutdown_save": "map"}
+    with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
+        publisher = run.node.create_publisher(PointCloud2, "/sim/points",
+                                              QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE))
+        run.spin_until(lambda: publisher.get_subscription_count() > 0, 90.0, "the mapper to subscribe")
+        settle = time.monotonic() + DISCOVERY_SETTLE
+        run.spin_until(lambda: time.monotonic() >= settle, 10.0, "discovery")
+        for k, (sweep, _) in enumerate(scans):
+            publisher.publish(to_point_cloud2(sweep.points, 100.0 + k / lidar.rate, "lidar", times=sweep.times))
+            due = time.monotonic() + 0.3
+            run.spin_until(lambda: time.monotonic() >= due, 10.0, "the next publication")
+        run.spin_until(lambda: (_status(run.log) or (0, 0))[1] >= 3, 60.0, "three scans ingested")
+        run.proc.send_signal(signal.SIGINT)
+        code = run.proc.wait(timeout=120)
+        text = run.text()
+    assert code == 0, text
+    assert (out_dir / "map.pt").is_file() and (out_dir / "poses.txt").is_file(), text
+    assert not (out_dir / "mesh.ply").exists(), text
+    result = subprocess.run([str(executable(prefix, "mesh")), str(out_dir / "map.pt"), "--out",
+                             str(out_dir / "mesh.ply"), "--set", "refine.iterations=1"],
+                            capture_output=True, text=True, timeout=300,
+                            env=ros_env(np.random.randint(1, 100), tmp_path / "log"))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert len(load_mesh(out_dir / "mesh.ply").faces) > 1000, result.stdout
+    # a setting that shapes the map is refused, naming it
+    result = subprocess.run([str(executable(prefix, "mesh")), str(out_dir / "map.pt"), "--out",
+                             str(tmp_path / "other.ply"), "--set", "octree.leaf_size=0.1"],
+                            capture_output=True, text=True, timeout=300,
+                            env=ros_env(np.random.randint(1, 100), tmp_path / "log"))
+    assert result.returncode == 2 and "octree.leaf_size: only mesher.* and refine.*" in result.stderr
 
 
 @pytest.mark.ros

@@ -56,7 +56,7 @@ def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(t
     support = octree.support(points)
     replay_before = len(tr.replay)
 
-    sub.swap_out(tr, key)
+    sub.swap_out(tr, [key])
     assert sub.swapped and (tmp_path / f"region-{key}.pt").exists()
     assert octree.num_leaves() < leaves.numel()
     assert not ((octree.leaves.keys >> (3 * sub.shift)) == key).any()
@@ -87,7 +87,7 @@ def test_corners_trained_while_their_region_was_out_keep_their_new_values(traine
     mapper.submaps._folder = tmp_path
     sub, octree, tr = mapper.submaps, mapper.trainer.field.octree, mapper.trainer
     key = busiest_region(mapper)
-    sub.swap_out(tr, key)
+    sub.swap_out(tr, [key])
     # a corner the region shares with resident leaves is trained on; swapping in keeps it
     level = octree.levels - 1
     with torch.no_grad():
@@ -109,9 +109,7 @@ def test_follow_swaps_out_far_regions_and_a_scan_reaching_one_loads_it(tmp_path)
     rng = np.random.default_rng(1)
     first = mapper.ingest(scenes.scan(TRAJECTORY[0], noise=0.02, rng=rng, max_range=8.0)[0], TRAJECTORY[0])
     leaves = mapper.trainer.field.octree.num_leaves()
-    far = TRAJECTORY[0] + np.array([40.0, 0.0, 0.0])  # an empty scan from far away
-    mapper.apply(type(first)(first.leaves[:0], first.seen[:0], first.samples.select(torch.zeros(
-        len(first.samples), dtype=torch.bool)), 0, 0, origin=far))
+    mapper.apply(_far_update(first, TRAJECTORY[0] + np.array([40.0, 0.0, 0.0])))
     assert mapper.trainer.field.octree.num_leaves() == 0 and mapper.submaps.swapped
     assert mapper.has_map()
     mapper.apply(first)  # the first scan again: its regions come back
@@ -125,8 +123,7 @@ def test_the_whole_mesh_and_a_checkpoint_include_swapped_regions(trained, tmp_pa
     whole = mapper.full_mesh(refine=False, live=True)
     sub, tr = mapper.submaps, mapper.trainer
     sub.resident = set(int(k) for k in sub.keys(tr.field.octree.leaves.keys))
-    for key in list(sub.resident)[::2]:
-        sub.swap_out(tr, key)
+    sub.swap_out(tr, sorted(sub.resident)[::2])  # several at once: one renumbering
     assert sub.swapped
     split = mapper.full_mesh(refine=False, live=True)
     assert len(split.faces) == len(whole.faces)
@@ -168,3 +165,52 @@ def test_region_keys_are_leaf_codes_shifted_and_boxes_hold_their_leaves(trained)
     lo, hi = sub.boxes(keys)
     centres = (morton.decode_array(octree.leaves.keys.numpy()) + 0.5) * octree.leaf_size
     assert np.all((centres >= lo) & (centres <= hi))
+
+
+def test_the_mesh_tool_meshes_a_saved_map_and_refuses_what_is_no_map(trained, tmp_path, capsys):
+    from hessianforge_ros.metrics import load_mesh
+    from hessianforge_ros.tools import mesh as mesh_tool
+
+    mapper, _ = trained
+    mapper.save_checkpoint(tmp_path / "map.pt")
+    expected = mapper.full_mesh(refine=False, live=True)
+    assert mesh_tool.main([str(tmp_path / "map.pt"), "--out", str(tmp_path / "mesh.ply"), "--no-refine"]) == 0
+    assert len(load_mesh(tmp_path / "mesh.ply").faces) == len(expected.faces) > 0
+    assert mesh_tool.main([str(tmp_path / "map.pt"), "--out", str(tmp_path / "x.ply"),
+                           "--set", "trainer.batch_size=2"]) == 2
+    assert "trainer.batch_size: only mesher.* and refine.*" in capsys.readouterr().err
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    assert mesh_tool.main([str(tmp_path / "junk.pt"), "--out", str(tmp_path / "x.ply")]) == 2
+    assert "junk.pt: not a readable hessianforge_ros checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "x.ply").exists()
+
+
+def _far_update(update, origin):
+    """An update with nothing in it, from ``origin``: it only moves the sensor."""
+    return type(update)(update.leaves[:0], update.seen[:0], update.samples.select(
+        torch.zeros(len(update.samples), dtype=torch.bool)), 0, 0, origin=origin)
+
+
+def test_a_region_that_cannot_be_written_stays_and_one_that_cannot_be_read_is_named(tmp_path):
+    blocked = tmp_path / "not-a-folder"
+    blocked.write_text("a file where the regions' folder should be")
+    cfg = small_config(**{**REGION, "submaps.keep_radius": 9.0, "submaps.folder": str(blocked / "regions"),
+                          "sampling.max_range": 8.0})
+    mapper = Mapper(cfg, use_odometry=False)
+    rng = np.random.default_rng(2)
+    first = mapper.ingest(scenes.scan(TRAJECTORY[0], noise=0.02, rng=rng, max_range=8.0)[0], TRAJECTORY[0])
+    leaves = mapper.trainer.field.octree.num_leaves()
+    mapper.apply(_far_update(first, TRAJECTORY[0] + np.array([40.0, 0.0, 0.0])))
+    assert mapper.trainer.field.octree.num_leaves() == leaves and not mapper.submaps.swapped
+    assert mapper.regions()["swap_errors"] == 1
+    assert "could not be written to" in mapper.submaps.last_error and "stay in memory" in mapper.submaps.last_error
+
+    mapper.submaps._folder, mapper.submaps._retry_at = tmp_path, 0  # a folder again
+    mapper.apply(_far_update(first, TRAJECTORY[0] + np.array([40.0, 0.0, 0.0])))
+    assert mapper.trainer.field.octree.num_leaves() == 0
+    damaged = next(iter(mapper.submaps.swapped.values()))
+    damaged.write_bytes(b"damaged")
+    mapper.apply(first)  # mapping goes on; the damaged region is named and lost
+    assert mapper.regions()["swap_errors"] == 2
+    assert f"could not be loaded back from {damaged} and is lost" in mapper.submaps.last_error
+    assert 0 < mapper.trainer.field.octree.num_leaves()
