@@ -46,7 +46,7 @@ def run_one(name: str, km: float, steps: int, seed: int, out: Path) -> dict:
 
     def keep_hits(mapper, s):
         if int(round(s.stamp * 10)) % 5 == 0:  # every 5th scan, every 8th hit: the observed part
-            hits.append(s.points[::8] @ s.pose[:3, :3].T + s.pose[:3, 3])
+            hits.append(s.points[::8] @ s.gt_pose[:3, :3].T + s.gt_pose[:3, 3])
 
     started = time.perf_counter()
     result = map_sequence(cfg, (sweep(k) for k in range(count)), total=count, poses="gt",

@@ -182,7 +182,8 @@ class SubmapConfig:
     keep_radius: float = _f(150.0, "regions of the map farther than this from the sensor are written to "
                             "disk and freed; a scan that reaches one loads it back (m; at least "
                             "sampling.max_range + region_size / 2; 0: the whole map stays in memory)", min=0.0)
-    region_size: float = _f(64.0, "edge of the cubic regions the map is swapped by (m)", min=0.0,
+    region_size: float = _f(50.0, "edge of the cubic regions the map is swapped by, rounded up to the "
+                            "leaf size times a power of two (m)", min=0.0,
                             min_exclusive=True)
     folder: str = _f("", "where swapped regions are written (empty: a temporary folder, removed "
                      "when the map is closed)")

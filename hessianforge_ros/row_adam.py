@@ -73,18 +73,21 @@ class RowAdam:
             m[g.rows], v[g.rows] = m_rows, v_rows
             p[g.rows] = g.values - self.lr * (m_rows / c1) / ((v_rows / c2).sqrt() + self.eps)
 
-    def rows(self, level: int, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Copies of the moments (first, second) of ``rows`` (K,) of ``level`` (None before any step)."""
+    def rows(self, level: int, rows: torch.Tensor, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Copies of the moments (first, second) of ``rows`` (K,) of ``level``, whose feature
+        matrix is ``like`` (None before any step)."""
         if self.exp_avg[level] is None:
             return None
-        return self.exp_avg[level][rows].clone(), self.exp_avg_sq[level][rows].clone()
+        m, v = self._moments(level, like)
+        return m[rows].clone(), v[rows].clone()
 
-    def keep(self, level: int, rows: torch.Tensor) -> None:
+    def keep(self, level: int, rows: torch.Tensor, like: torch.Tensor) -> None:
         """Keep only the moments of ``rows`` (K,) of ``level``, renumbered in their order (the
-        octree freed the others: ``FeatureOctree.drop``)."""
+        octree freed the others: ``FeatureOctree.drop``); ``like``: the level's feature matrix
+        before the drop (rows allocated since the last step have no moments yet)."""
         if self.exp_avg[level] is not None:
-            self.exp_avg[level] = self.exp_avg[level][rows].clone()
-            self.exp_avg_sq[level] = self.exp_avg_sq[level][rows].clone()
+            m, v = self._moments(level, like)
+            self.exp_avg[level], self.exp_avg_sq[level] = m[rows].clone(), v[rows].clone()
 
     def set_rows(self, level: int, rows: torch.Tensor, moments: tuple[torch.Tensor, torch.Tensor],
                  like: torch.Tensor) -> None:

@@ -159,7 +159,8 @@ class Submaps:
                 part, sources = octree.part_state(ids, seen)
                 self.write(key, {"field": {"octree": part, "decoder": decoder,
                                            "decoder_cfg": trainer.field.decoder_cfg.__dict__.copy()},
-                                 "adam": [adam.rows(level, rows) for level, rows in enumerate(sources)]})
+                                 "adam": [adam.rows(level, rows, octree.features[level])
+                                          for level, rows in enumerate(sources)]})
                 written.append(key)
                 all_ids.append(ids)
                 all_seen.append(seen)
@@ -167,8 +168,9 @@ class Submaps:
             for key in written:
                 del self.swapped[key]
             raise
+        before = list(octree.features)
         for level, rows in enumerate(octree.drop(torch.cat(all_ids), torch.cat(all_seen))):
-            adam.keep(level, rows)
+            adam.keep(level, rows, before[level])
         gone = torch.tensor(sorted(keys), dtype=torch.int64)
         shift = 3 * self.shift
         self.samples_dropped += trainer.replay.drop_where(

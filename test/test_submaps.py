@@ -30,8 +30,8 @@ def corner_state(mapper):
     out = {}
     for level, table in enumerate(octree.corners):
         rows = table.values
-        out[level] = dict(zip(table.keys.tolist(), zip(octree.features[level].detach()[rows],
-                                                       adam.exp_avg[level][rows], adam.exp_avg_sq[level][rows])))
+        m, v = adam.rows(level, rows, octree.features[level])
+        out[level] = dict(zip(table.keys.tolist(), zip(octree.features[level].detach()[rows], m, v)))
     return out
 
 
@@ -48,6 +48,12 @@ def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(t
     sub, octree, tr = mapper.submaps, mapper.trainer.field.octree, mapper.trainer
     sub.resident = set(int(k) for k in sub.keys(octree.leaves.keys))
     key = busiest_region(mapper)
+    # a swap leaves the matrices without spare rows: leaves allocated after it, before the next
+    # step, have rows that Adam has no moments for yet
+    sub.swap_out(tr, [min(k for k in sub.resident if k != key)])
+    rng = np.random.default_rng(3)
+    octree.allocate(torch.from_numpy(scenes.scan(TRAJECTORY[3], rng=rng, max_range=8.0)[1].astype(np.float32)))
+    assert any(octree.features[n].shape[0] > tr.feature_optimizer.exp_avg[n].shape[0] for n in range(octree.levels))
     points = torch.from_numpy(exact.astype(np.float32))
     in_region = (octree.leaf_codes(points) >> (3 * sub.shift)) == key
     before_sdf, before_inside = mapper.trainer.field.query(points)
