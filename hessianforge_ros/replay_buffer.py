@@ -28,6 +28,7 @@ from .sampling import Samples
 BYTES_PER_SAMPLE = 12 + 4 + 1 + 8 + 8
 DEAD_SHARE = 0.25  # evicted rows are removed once they are this share of the rows
 KEPT_WHEN_FULL = 0.9  # share of the cap a compaction at the cap keeps (the newest)
+EVICTED = -(1 << 62)  # the rank of a row evicted with its cell's part of the map (never alive)
 
 
 class ReplayBuffer:
@@ -126,18 +127,19 @@ class ReplayBuffer:
         # of a cell rank after all it ever held
         self.rows, self.dead = int(keep.numel()), 0
 
-    def drop_where(self, where) -> int:
-        """Remove every row whose point ``where`` (callable: (R,3) -> (R,) bool) picks, alive or
-        not (their part of the map was freed); returns how many alive ones went."""
-        index = torch.arange(self.rows, device=self.device)
-        gone = where(self._points[: self.rows])
-        alive = self._alive(index)
-        keep = torch.nonzero(~gone).squeeze(1)
-        removed = int((alive & gone).sum())
-        self._points, self._labels = self._points[keep], self._labels[keep]
-        self._kind, self._cell_ids, self._rank = self._kind[keep], self._cell_ids[keep], self._rank[keep]
-        self.rows, self.dead = int(keep.numel()), int((~alive[keep]).sum())
-        return removed
+    def drop_cells(self, where) -> int:
+        """Evict every row of the cells whose centre ``where`` (callable: (C,3) m -> (C,) bool)
+        picks (their part of the map was freed; a cell astride the border goes with its centre);
+        returns how many alive rows went. Rows are marked evicted, not moved: the next compaction
+        removes them."""
+        centres = (morton.decode(self._codes[: self.cells]).to(torch.float32) + 0.5) * self.cfg.cell_size
+        rows = torch.nonzero(where(centres)[self._cell_ids[: self.rows]]).squeeze(1)
+        rows = rows[self._alive(rows)]
+        self._rank[rows] = EVICTED
+        self.dead += int(rows.numel())
+        if self.dead > DEAD_SHARE * self.rows:
+            self.compact()
+        return int(rows.numel())
 
     def draw(self, n: int, generator: torch.Generator | None = None, recent: int = 0) -> Samples:
         """n samples drawn uniformly with replacement from those kept (empty when none are), or

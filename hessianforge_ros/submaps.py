@@ -12,7 +12,8 @@ octree renumbers its rows, Adam follows) and drops the replay samples inside it.
 leaves or seen marks fall in a swapped region loads it back first: its corners the map lacks
 take the file's features and moments, the corners it shares with the rest (trained since) keep
 theirs. Regions farther than ``keep_radius`` from the sensor (at least the sensor's reach plus
-half a region: a region is never swapped out by the scan that would load it back) go out.
+half a region: a region is never swapped out by the scan that would load it back) go out, all at
+once when they hold a quarter of the leaves in memory (each swap copies the map in memory once).
 
 The whole map's mesh is taken through :class:`RegionalField`: points in a swapped region are
 answered by that region's own field (its features with the decoder it was swapped out with, the
@@ -37,6 +38,7 @@ from .field import NeuralSDF
 
 CACHED_REGIONS = 8  # swapped regions a RegionalField holds loaded at once
 RETRY_SCANS = 100  # scans after a failed swap before swapping is tried again
+SWAP_SHARE = 0.25  # regions are swapped out once those far away hold this share of the leaves in memory
 
 
 def load_region(path: Path, mmap: bool = False) -> dict:
@@ -128,13 +130,25 @@ class Submaps:
         self._scans += 1
         if update.origin is not None and self._scans >= self._retry_at:
             far = self.far(np.asarray(update.origin, dtype=np.float64))
-            if far:
+            if far and self._worth_it(trainer.field.octree, far):
                 try:
                     self.swap_out(trainer, far)
                 except OSError as exc:  # kept in memory; tried again RETRY_SCANS later
                     self._retry_at = self._scans + RETRY_SCANS
                     self._failed(f"regions could not be written to {self.folder_name()}, they stay in "
                                  f"memory: {exc}")
+
+    def _worth_it(self, octree, keys: list[int]) -> bool:
+        """Whether regions ``keys`` hold at least SWAP_SHARE of the leaves in memory: a swap
+        renumbers (copies) all the map in memory, so it waits until it frees a good share of
+        it (amortised, like a doubling array's growth)."""
+        codes = octree.leaves.keys
+        held = 0
+        for key in keys:
+            lo, hi = self.code_range(key)
+            held += int(torch.searchsorted(codes, torch.tensor([hi], dtype=codes.dtype)) -
+                        torch.searchsorted(codes, torch.tensor([lo], dtype=codes.dtype)))
+        return held >= SWAP_SHARE * max(1, codes.numel())
 
     def _failed(self, message: str) -> None:
         self.errors += 1
@@ -173,8 +187,8 @@ class Submaps:
             adam.keep(level, rows, before[level])
         gone = torch.tensor(sorted(keys), dtype=torch.int64)
         shift = 3 * self.shift
-        self.samples_dropped += trainer.replay.drop_where(
-            lambda points: torch.isin(octree.leaf_codes(points) >> shift, gone))
+        self.samples_dropped += trainer.replay.drop_cells(
+            lambda centres: torch.isin(octree.leaf_codes(centres) >> shift, gone))
         self.resident.difference_update(keys)
         self.swaps_out += len(keys)
 
