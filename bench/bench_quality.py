@@ -1,11 +1,12 @@
-"""Reconstruction quality of the mapper's ablations and of classical baselines on one simulated street.
+"""Reconstruction quality of the mapper's ablations and of classical baselines on one simulated scene.
 
-    python bench/bench_quality.py --out out/bench [--frames 100] [--seed 0] [--noise 0.02]
+    python bench/bench_quality.py --out out/bench [--scene street|square|hills] [--frames 100] [--seed 0] [--noise 0.02]
                                   [--beams 64] [--columns 2048] [--steps N] [--params FILE]
                                   [--cpu-small] [--rows plain vcycle hessian refine tsdf poisson]
                                   [--reuse ROW ...] [--jobs N]
 
-One seeded street is simulated into OUT/sim (kept when it exists with the same settings). Every
+One seeded scene (``--scene``: the street, a wide square, a hilly road; ``simulate --scene``) is
+simulated into OUT/sim (kept when it exists with the same settings). Every
 learned row runs the offline mapper (``tools/map.py``) with ground-truth poses, each row in a process
 of its own (``--jobs`` of them at once):
 
@@ -54,6 +55,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder")
+    p.add_argument("--scene", choices=["street", "square", "hills"], default="street",
+                   help="the simulated scene (simulate --scene)")
     p.add_argument("--frames", type=int, default=100, help="scans of the simulated street")
     p.add_argument("--seed", type=int, default=0, help="street and noise seed")
     p.add_argument("--noise", type=float, default=0.02, help="range noise std (m)")

@@ -222,3 +222,32 @@ def test_simulate_help_and_bag_flag(tmp_path, capsys):
     argv = ["--frames", "2", "--beams", "8", "--columns", "64", "--out", str(out), "--bag"]
     assert simulate.main(argv) == 0
     assert (out / "bag" / "metadata.yaml").is_file()
+
+
+@pytest.mark.parametrize("scene", ["square", "hills"])
+def test_the_other_scenes_are_driven_through_and_their_hits_lie_on_their_surface(tmp_path, scene):
+    out = tmp_path / scene
+    assert simulate.main(["--scene", scene, "--frames", "2", "--beams", "16", "--columns", "256",
+                          "--noise", "0", "--out", str(out)]) == 0
+    info = json.loads((out / "scene.json").read_text())
+    assert info["scene"] == scene and scene in info
+    gt = trimesh.load(out / "gt_mesh.ply")
+    seq = KittiSequence(out)
+    frame = seq[1]
+    world = frame.points.astype(np.float64) @ frame.pose[:3, :3].T + frame.pose[:3, 3]
+    pick = np.random.default_rng(0).choice(len(world), 200, replace=False)
+    assert np.percentile(_distance_to_mesh(gt, world[pick]), 99) < 2e-3
+    if scene == "hills":  # the sensor rides the terrain, pitched with it, 1.73 m above the road
+        from hessianforge_ros.simulation.hills import HillsConfig, ground_height
+        cfg = HillsConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in info["hills"].items()})
+        x, y, z = frame.pose[:3, 3]
+        assert z == pytest.approx(float(ground_height(cfg, x, y)) + 1.73, abs=1e-6)
+        ring = world[np.linalg.norm(world[:, :2] - [x, y], axis=1) < 6.0]
+        below = ring[:, 2] < z - 1.0  # the road around the sensor is hit, not missed under it
+        assert below.sum() > 10
+
+
+def test_street_settings_are_refused_for_another_scene(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        simulate.main(["--scene", "square", "--out", str(tmp_path / "x"), "--street", "road_width=6"])
+    assert exit_info.value.code == 2 and "apply to --scene street" in capsys.readouterr().err

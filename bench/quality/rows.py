@@ -102,12 +102,14 @@ class PeakRSS:
 
 
 def simulate(sim_dir: Path, args) -> bool:
-    """Simulate the street into ``sim_dir`` unless it holds one with the same settings.
+    """Simulate the scene (``args.scene``, default the street) into ``sim_dir`` unless it holds
+    one with the same settings.
 
     Returns True when it simulated, False when it kept the existing sequence.
     """
+    scene = getattr(args, "scene", "street")
     settings = {"frames": args.frames, "seed": args.seed, "noise": args.noise,
-                "beams": args.beams, "columns": args.columns}
+                "beams": args.beams, "columns": args.columns, **({"scene": scene} if scene != "street" else {})}
     marker = sim_dir / "bench_settings.json"
     if marker.exists() and (sim_dir / "gt_mesh.ply").exists() and (sim_dir / "scene.json").exists():
         try:
@@ -117,7 +119,7 @@ def simulate(sim_dir: Path, args) -> bool:
         except (OSError, ValueError):
             pass
     from hessianforge_ros.tools import simulate as sim_tool
-    argv = ["--out", str(sim_dir), "--frames", str(args.frames), "--seed", str(args.seed),
+    argv = ["--out", str(sim_dir), "--scene", scene, "--frames", str(args.frames), "--seed", str(args.seed),
             "--noise", str(args.noise), "--beams", str(args.beams), "--columns", str(args.columns)]
     if marker.exists():
         marker.unlink()

@@ -1,4 +1,9 @@
-"""Simulate a LiDAR drive down a procedural street and write it as a KITTI sequence with ground truth.
+"""Simulate a LiDAR drive through a procedural scene and write it as a KITTI sequence with ground truth.
+
+Scenes (``--scene``): ``street`` (buildings, cars, poles and trees along a road), ``square`` (a
+wide parking lot ringed by far facades: :mod:`hessianforge_ros.simulation.square`) and ``hills``
+(a rolling road between banks, with retaining walls, guard rails and vegetation; the sensor
+follows the terrain: :mod:`hessianforge_ros.simulation.hills`).
 
 Output folder::
 
@@ -7,7 +12,7 @@ Output folder::
                                without --distortion: the sweep is then taken from one pose)
     times.txt                  scan stamps (s), 1 / rate apart, the first at 0
     poses.txt, calib.txt       T_world_lidar at each scan start (Tr = identity, so camera = LiDAR poses)
-    gt_mesh.ply                the street surface, in the same world frame as poses.txt
+    gt_mesh.ply                the scene's surface, in the same world frame as poses.txt
     scene.json                 every setting used, seed included
 
 Poses are in the street's world frame (not relative to the first scan), so gt_mesh.ply and the poses
@@ -32,7 +37,12 @@ from hessianforge_ros.atomic import export_mesh, write_text
 from hessianforge_ros.config import parse_assignments
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
 from hessianforge_ros.simulation.lidar import LidarConfig, scan
+from hessianforge_ros.simulation.hills import HillsConfig, ground_height, ground_slope, make_hills
+from hessianforge_ros.simulation.square import SquareConfig, make_square
 from hessianforge_ros.simulation.street import StreetConfig, make_street
+
+SCENES = {"street": (StreetConfig, make_street), "square": (SquareConfig, make_square),
+          "hills": (HillsConfig, make_hills)}
 
 
 @dataclass
@@ -71,6 +81,22 @@ class Trajectory:
         return pose
 
 
+@dataclass
+class TerrainTrajectory(Trajectory):
+    """A ``Trajectory`` that keeps ``height`` above a terrain and pitches with its slope along
+    the road (``hills``)."""
+
+    terrain: HillsConfig | None = None
+
+    def pose(self, t: float) -> np.ndarray:
+        pose = super().pose(t)
+        x, y = pose[0, 3], pose[1, 3]
+        pose[2, 3] = float(ground_height(self.terrain, x, y)) + self.height
+        pitch = Rotation.from_euler("y", -np.arctan(ground_slope(self.terrain, x))).as_matrix()
+        pose[:3, :3] = pose[:3, :3] @ pitch
+        return pose
+
+
 def _frames(mesh, trajectory: Trajectory, lidar_cfg: LidarConfig, count: int, distortion: bool,
             rng: np.random.Generator) -> Iterator[Frame]:
     """Scan ``count`` sweeps along the trajectory; each frame's pose is the pose at its scan start.
@@ -103,13 +129,14 @@ def _street_settings(items: list[str]) -> dict:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="simulate",
-        description="Drive a simulated spinning LiDAR down a seeded procedural street and write the scans "
+        description="Drive a simulated spinning LiDAR through a seeded procedural scene and write the scans "
                     "as a KITTI odometry sequence, with the ground-truth mesh (gt_mesh.ply) and the "
                     "settings (scene.json).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="output folder (created; an earlier sequence there is replaced)")
+    parser.add_argument("--scene", choices=list(SCENES), default="street", help="what is driven through")
     parser.add_argument("--frames", type=int, default=50, help="number of scans")
     parser.add_argument("--seed", type=int, default=0, help="seed of the street layout and of the sensor noise")
     sensor = LidarConfig()  # the defaults: a Velodyne HDL-64E at 10 Hz
@@ -152,15 +179,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     trajectory = Trajectory(speed=args.speed)
     travel = args.speed * args.frames / lidar_cfg.rate
+    if args.street and args.scene != "street":
+        parser.error(f"--street settings apply to --scene street, not {args.scene}")
+    layout, make_scene = SCENES[args.scene]
     try:
-        street_cfg = StreetConfig(length=2.0 * trajectory.start_x + travel, seed=args.seed,
-                                  **_street_settings(args.street))
+        street_cfg = layout(length=2.0 * trajectory.start_x + travel, seed=args.seed,
+                            **_street_settings(args.street))
     except ValueError as error:
         parser.error(str(error))
+    if args.scene == "hills":
+        trajectory = TerrainTrajectory(speed=args.speed, terrain=street_cfg)
 
     out_dir: Path = args.out
     out_dir.mkdir(parents=True, exist_ok=True)
-    mesh = make_street(street_cfg)
+    mesh = make_scene(street_cfg)
     rng = np.random.default_rng([args.seed, 1])
     frames = _frames(mesh, trajectory, lidar_cfg, args.frames, args.distortion, rng)
     write_kitti_sequence(out_dir, tqdm(frames, total=args.frames, desc="simulate", unit="scan"))
@@ -170,9 +202,10 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "frames": args.frames,
         "distortion": args.distortion,
-        "street": dataclasses.asdict(street_cfg),
+        "scene": args.scene,
+        args.scene: dataclasses.asdict(street_cfg),
         "lidar": dataclasses.asdict(lidar_cfg),
-        "trajectory": dataclasses.asdict(trajectory),
+        "trajectory": {k: v for k, v in dataclasses.asdict(trajectory).items() if k != "terrain"},
     }
     write_text(out_dir / "scene.json", json.dumps(scene, indent=2) + "\n")
     if args.bag:
