@@ -187,6 +187,7 @@ class FrontEndProcess:
         self._count_lock = threading.Lock()
         self.in_flight = 0
         self._memory = 0
+        self._final_state: dict | None = None
         self.alive = True
         self.ready = threading.Event()  # set once the process has started and compiled its kernels
         self._reader = threading.Thread(target=self._read, name="front end reader", daemon=True)
@@ -260,7 +261,10 @@ class FrontEndProcess:
         return reply
 
     def state(self, timeout: float = 60.0) -> dict:
-        """The front end's state for a checkpoint (after the scans submitted so far)."""
+        """The front end's state for a checkpoint (after the scans submitted so far; once closed,
+        the state it had then, when ``close`` kept it)."""
+        if not self.alive and self._final_state is not None:
+            return self._final_state
         return self._call(("state",), timeout)
 
     def load_state(self, state: dict, timeout: float = 60.0) -> None:
@@ -273,8 +277,14 @@ class FrontEndProcess:
         """The front end's memory as of its last update (its hit map)."""
         return self._memory
 
-    def close(self, timeout: float = 5.0) -> None:
-        """Stop the process (it finishes the scan at hand); killed after ``timeout`` s."""
+    def close(self, timeout: float = 5.0, keep_state: bool = False) -> None:
+        """Stop the process (it finishes the scan at hand); killed after ``timeout`` s.
+        ``keep_state``: ask for its state first (within ``timeout``), for a checkpoint after."""
+        if self.alive and keep_state:
+            try:
+                self._final_state = self.state(timeout)
+            except (RuntimeError, TimeoutError, OSError):
+                pass  # a checkpoint then fails, naming the front end
         if self.alive:
             self._outbox.put(None)
         self._process.join(timeout)

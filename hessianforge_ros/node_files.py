@@ -135,7 +135,8 @@ class MapFiles:
         # the front end's share of the time: half of it at most
         while self.front.in_flight > 0 and self.front.alive and time.monotonic() < deadline - 0.5 * self.cfg.node.shutdown_timeout:
             time.sleep(0.02)
-        self.front.close()
+        # its state (hit map) kept for a map file saved at shutdown
+        self.front.close(keep_state=self.cfg.node.save_on_shutdown and self.cfg.node.shutdown_save != "mesh")
         self.results.join(5.0)
         self.training.stop()
         self.log_status()

@@ -37,6 +37,15 @@ def keep_freed_memory() -> bool:
                 and mallopt(_M_TOP_PAD, 64 << 20))
 
 
+def release_freed_memory() -> bool:
+    """Hand the freed memory of every malloc arena back to the kernel (glibc ``malloc_trim``);
+    False where not glibc. For after a burst of allocations that will not come again soon."""
+    try:
+        return bool(ctypes.CDLL(None).malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
+
+
 def available_cores() -> int:
     """Cores this process may run on."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -35,6 +35,7 @@ import torch
 from . import atomic, morton
 from .config import MapperConfig
 from .field import NeuralSDF
+from .runtime import release_freed_memory
 
 CACHED_REGIONS = 8  # swapped regions a RegionalField holds loaded at once
 RETRY_SCANS = 100  # scans after a failed swap before swapping is tried again
@@ -117,6 +118,12 @@ class Submaps:
         reaches, then swap out those left farther than ``radius`` (call under the lock)."""
         if not self.enabled:
             return
+        swaps = self.swaps_in + self.swaps_out
+        self._follow(trainer, update)
+        if self.swaps_in + self.swaps_out > swaps:  # the regions' arrays came and went in pieces
+            release_freed_memory()
+
+    def _follow(self, trainer, update) -> None:
         reached = np.union1d(self.keys(update.leaves), self.keys(update.seen))
         for key in reached:
             if int(key) in self.swapped:
