@@ -136,12 +136,23 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
     assert len(np.loadtxt(out_dir / "poses.txt", ndmin=2)) >= ingested + 2
 
 
-@pytest.mark.ros
-def test_a_stop_signal_leads_to_a_saved_map_within_the_shutdown_timeout_whatever_is_queued(
-        prefix, tmp_path, monkeypatch):
+def _reliable_publisher(run):
+    """A reliable PointCloud2 publisher on /sim/points, once the mapper subscribed and discovery
+    settled."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
+    publisher = run.node.create_publisher(PointCloud2, "/sim/points",
+                                          QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE))
+    run.spin_until(lambda: publisher.get_subscription_count() > 0, 90.0, "the mapper to subscribe")
+    settle = time.monotonic() + DISCOVERY_SETTLE
+    run.spin_until(lambda: time.monotonic() >= settle, 10.0, "discovery")
+    return publisher
+
+
+@pytest.mark.ros
+def test_a_stop_signal_leads_to_a_saved_map_within_the_shutdown_timeout_whatever_is_queued(
+        prefix, tmp_path, monkeypatch):
     from msg_adapters.point_cloud2 import to_point_cloud2
 
     mesh, trajectory, lidar = _street()
@@ -153,11 +164,7 @@ def test_a_stop_signal_leads_to_a_saved_map_within_the_shutdown_timeout_whatever
     settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "node.shutdown_timeout": timeout,
                 "trainer.steps_per_scan": 500, "trainer.final_steps": 10**6}
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
-        publisher = run.node.create_publisher(PointCloud2, "/sim/points",
-                                              QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE))
-        run.spin_until(lambda: publisher.get_subscription_count() > 0, 90.0, "the mapper to subscribe")
-        settle = time.monotonic() + DISCOVERY_SETTLE
-        run.spin_until(lambda: time.monotonic() >= settle, 10.0, "discovery")
+        publisher = _reliable_publisher(run)
         for k, (sweep, _) in enumerate(scans):  # at 10 Hz, then the signal at once
             publisher.publish(to_point_cloud2(sweep.points, 100.0 + k / lidar.rate, "lidar", times=sweep.times))
             due = time.monotonic() + 1.0 / lidar.rate
@@ -180,9 +187,6 @@ def test_a_stop_signal_leads_to_a_saved_map_within_the_shutdown_timeout_whatever
 
 @pytest.mark.ros
 def test_a_map_saved_at_shutdown_instead_of_its_mesh_is_meshed_by_the_mesh_tool(prefix, tmp_path, monkeypatch):
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import PointCloud2
-
     from hessianforge_ros.metrics import load_mesh
     from msg_adapters.point_cloud2 import to_point_cloud2
 
@@ -191,11 +195,7 @@ def test_a_map_saved_at_shutdown_instead_of_its_mesh_is_meshed_by_the_mesh_tool(
     out_dir = tmp_path / "out"
     settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "node.shutdown_save": "map"}
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
-        publisher = run.node.create_publisher(PointCloud2, "/sim/points",
-                                              QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE))
-        run.spin_until(lambda: publisher.get_subscription_count() > 0, 90.0, "the mapper to subscribe")
-        settle = time.monotonic() + DISCOVERY_SETTLE
-        run.spin_until(lambda: time.monotonic() >= settle, 10.0, "discovery")
+        publisher = _reliable_publisher(run)
         for k, (sweep, _) in enumerate(scans):
             publisher.publish(to_point_cloud2(sweep.points, 100.0 + k / lidar.rate, "lidar", times=sweep.times))
             due = time.monotonic() + 0.3
