@@ -321,11 +321,6 @@ class FeatureOctree(nn.Module):
         return tree
 
     # ------------------------------------------------------------------ parts of the map
-    def leaf_ids(self, codes: torch.Tensor) -> torch.Tensor:
-        """The ids (K,) of the allocated leaves among Morton ``codes`` (M,)."""
-        ids, found = self.leaves.find(codes.to(self.device_))
-        return ids[found]
-
     def part_state(self, ids: torch.Tensor, seen: torch.Tensor) -> tuple[dict, list[torch.Tensor]]:
         """The leaves ``ids`` (K,) as an octree of their own (a ``state``: their corners' features
         copied, shared corners included) with the seen-free codes ``seen`` (S,); and per level

@@ -150,11 +150,7 @@ class Submaps:
         renumbers (copies) all the map in memory, so it waits until it frees a good share of
         it (amortised, like a doubling array's growth)."""
         codes = octree.leaves.keys
-        held = 0
-        for key in keys:
-            lo, hi = self.code_range(key)
-            held += int(torch.searchsorted(codes, torch.tensor([hi], dtype=codes.dtype)) -
-                        torch.searchsorted(codes, torch.tensor([lo], dtype=codes.dtype)))
+        held = sum(_in_range(codes, codes, *self.code_range(key)).numel() for key in keys)
         return held >= SWAP_SHARE * max(1, codes.numel())
 
     def _failed(self, message: str) -> None:
