@@ -32,7 +32,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from hessianforge_ros import atomic  # noqa: E402
-from hessianforge_ros.config import (PROFILES, ConfigError, MapperConfig, config_from_flat,  # noqa: E402
+from hessianforge_ros.profiles import PROFILES  # noqa: E402
+from hessianforge_ros.config import (ConfigError, MapperConfig, config_from_flat,  # noqa: E402
                                      load_config, to_flat)
 from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
 from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402

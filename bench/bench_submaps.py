@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO))
 
 from bench_memory import drive, rss_mb  # noqa: E402
 from hessianforge_ros import atomic, metrics  # noqa: E402
-from hessianforge_ros.config import PROFILES, config_from_flat  # noqa: E402
+from hessianforge_ros.config import config_from_flat  # noqa: E402
+from hessianforge_ros.profiles import PROFILES  # noqa: E402
 from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
 
 ROWS = {"swapped": {"submaps.keep_radius": 1.0}, "in memory": {"submaps.keep_radius": 0.0}}

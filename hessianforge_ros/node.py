@@ -85,13 +85,13 @@ from msg_adapters.point_cloud2 import CloudError, read_cloud
 from msg_adapters.poses import (append_to_path, body_velocity, matrix_to_odometry, seconds_to_time,
                                 time_to_seconds)
 
-from .config import (PROFILES, ConfigError, MapperConfig, check_setting, config_from_flat, resolve_profile,
-                     setting_specs, to_flat)
+from .config import ConfigError, MapperConfig, check_setting, config_from_flat, setting_specs, to_flat
 from .device import pick_device
 from .front_end_process import Failure, FrontEndProcess, PoseResult, UpdateResult
 from .mapper import Mapper
 from .node_files import MapFiles
 from .node_parameters import descriptor, is_ros_parameter
+from .profiles import PROFILES, resolve_profile
 from .runtime import keep_freed_memory
 from .tf_output import NO_TF, TfOutput
 from .tiles import MeshTiles

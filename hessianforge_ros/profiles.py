@@ -1,0 +1,34 @@
+"""Device profiles: the settings ``node.profile`` gives the node beneath the user's own."""
+from __future__ import annotations
+
+from typing import Any
+
+from .config import ConfigError
+
+# Settings each device profile (node.profile) gives the node, beneath the user's own.
+PROFILES: dict[str, dict[str, Any]] = {
+    # the paper's sizes: the defaults above (a GPU trains them at a 10 Hz scan rate)
+    "paper": {},
+    # two CPU cores, one for the front end (odometry, ingestion), one for training: narrower MLPs
+    # and small batches (a step in about 75 ms); rays drawn one per leaf-sized cube of hits, so
+    # that they spread over all the surface seen (on the demo street, 2000 rays a scan: F 49.8 ->
+    # 64.0 %, recall 33.9 -> 49.1 %), 4000 of them (F 72.7 %; far more samples than training
+    # consumes at 10 Hz, 24k a scan against ~2.5k a step, which is what coverage needs); normals
+    # cached per leaf-sized voxel, which those rays revisit scan after scan
+    # (normals 50 -> 30 ms a scan, F 72.4 %); a smaller box re-meshed, less often (a local mesh
+    # of the default 25 m box took 8.8 s; beside training and ingestion, meshing slows both)
+    "cpu": {"decoder.hidden_dim": 64, "decoder.latent_dim": 16, "trainer.batch_size": 2048,
+            "loss.hessian_samples": 64, "sampling.rays_per_scan": 4000, "sampling.ray_stratum": 0.2,
+            "sampling.normal_map_voxel": 0.2, "mesher.local_radius": 15.0,
+            "trainer.steps_per_scan": 8, "trainer.final_steps": 400, "trainer.torch_threads": 1,
+            "node.mesh_period": 5.0},
+}
+
+
+def resolve_profile(name: str, cuda: bool) -> str:
+    """``node.profile`` -> the profile used: ``auto`` is paper with CUDA, cpu without."""
+    if name == "auto":
+        return "paper" if cuda else "cpu"
+    if name not in PROFILES:
+        raise ConfigError(f"node.profile: {name!r} is not one of {['auto', *PROFILES]}")
+    return name
