@@ -139,16 +139,16 @@ def time_update(field, mesher: Mesher, timer: QueryTimer, center, radius: float)
     blocks = mesher.blocks(field, center - radius, center + radius)
     timer.reset()
     start = time.perf_counter()
-    mesh = mesher.update(field, center)
+    meshed, _ = mesher.update(field, center)
     seconds = time.perf_counter() - start
     start = time.perf_counter()
-    mesher._assemble()  # the part of every update that scales with the whole map, not the box
+    mesher.assemble()  # the whole map's mesh, which the node's updates no longer make
     assemble_s = time.perf_counter() - start
     cells = len(blocks) * mesher.cells ** 3
     return {"radius_m": radius, "blocks": len(blocks), "cells": cells, "queried": timer.inside,
             "seconds": seconds, "query_s": timer.seconds, "assemble_s": assemble_s,
             "s_per_mcell": seconds / (cells / 1e6) if cells else float("nan"),
-            "faces": len(mesh.faces)}
+            "faces": sum(len(f) for _, f in meshed.values())}
 
 
 def main(argv=None) -> None:

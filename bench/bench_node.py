@@ -92,7 +92,7 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
     mapper = Mapper(cfg, use_odometry=False, front=front)
     decode = decoder()
     rows, step_profiles = [], []
-    tiles = MeshTiles.for_mesher(cfg.mesher.block_cells, cfg.node.mesh_resolution or cfg.mesher.resolution)
+    tiles = MeshTiles.for_mesher(cfg.node.mesh_resolution or cfg.mesher.resolution)
     for k, (points, times, _) in enumerate(sweeps):
         row = {"scan": k, "points": int(len(points))}
         if decode is not None:
@@ -109,8 +109,7 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
             step_profiles.append(mapper.profiled_step())
         if (len(sweeps) - 1 - k) % UPDATE_SCANS == 0 and k < len(sweeps) - 1:
             # meshes along the drive, as the node makes them: the map's tiles accumulate
-            earlier = mapper.local_mesh(resolution=cfg.node.mesh_resolution)
-            tiles.update(earlier.vertices, earlier.faces)
+            tiles.update(*mapper.local_mesh(resolution=cfg.node.mesh_resolution))
         rows.append(row)
         print(f"{k:>4} {len(points):>8} " + " ".join(f"{1e3 * row.get(s, float('nan')):>9.1f}"
                                                      for s in (*FRONT_STAGES, *APPLY_STAGES)), flush=True)
@@ -123,15 +122,15 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
     truth = np.linalg.inv(TRAJECTORY.pose(t_ref)) @ TRAJECTORY.pose(t_last)
     estimate = np.linalg.inv(pose_ref) @ pose_last
     started = time.perf_counter()
-    mesh = mapper.local_mesh(resolution=cfg.node.mesh_resolution)  # as the node publishes it
+    blocks, gone = mapper.local_mesh(resolution=cfg.node.mesh_resolution)  # as the node publishes it
     mesh_s = time.perf_counter() - started
     markers_s = publish_s = update_bytes = whole_bytes = None
-    changed, removed = tiles.update(mesh.vertices, mesh.faces)
+    changed, removed = tiles.update(blocks, gone)
     try:
         from rclpy.serialization import serialize_message
 
         from msg_adapters.mesh_markers import height_range, tiles_to_markers
-        heights = height_range(mesh.vertices)
+        heights = height_range(tiles.sample_vertices(100_000))
         started = time.perf_counter()
         markers = tiles_to_markers(changed, removed, cfg.node.map_frame, 0.0, heights)
         markers_s = time.perf_counter() - started
@@ -161,7 +160,7 @@ def run(cfg: MapperConfig, sweeps, rate: float, steps: int) -> tuple[list[dict],
         "local_mesh_s": mesh_s, "markers_s": markers_s, "publish_s": publish_s,
         "mesh_update": {"scans": UPDATE_SCANS, "tiles_changed": len(changed), "tiles_removed": len(removed),
                         "tiles": len(tiles.current), "bytes": update_bytes, "whole_mesh_bytes": whole_bytes},
-        "mesh_vertices": int(len(mesh.vertices)), "mesh_faces": int(len(mesh.faces)),
+        "mesh_vertices": tiles.size()[0], "mesh_faces": tiles.size()[1],
         "memory_mb": {part: size / 2**20 for part, size in mapper.memory().items()},
         "device": str(mapper.device),
     }

@@ -76,10 +76,11 @@ class NeuralSDF(nn.Module):
                 sdf[part] = self(points[part])[0]
         return sdf, inside
 
-    def frozen_copy(self) -> "NeuralSDF":
-        """An independent copy without gradients, for meshing while training goes on."""
+    def frozen_copy(self, lo=None, hi=None) -> "NeuralSDF":
+        """An independent copy without gradients, for meshing while training goes on; with a box
+        [lo, hi] (3,) m, of the leaves overlapping it only (``FeatureOctree.part``)."""
         twin = NeuralSDF(self.octree.cfg, self.decoder_cfg, self.device_)
-        twin.octree = self.octree.copy()
+        twin.octree = self.octree.copy() if lo is None else self.octree.part(lo, hi)
         twin.decoder.load_state_dict(self.decoder.state_dict())
         return twin.requires_grad_(False)
 

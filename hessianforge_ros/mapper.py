@@ -8,8 +8,9 @@ The node and the offline ``map`` tool both drive a ``Mapper``, and nothing else 
   ``front`` (``front_end.FrontEnd``), free of the field: the node runs them in a process of its
   own (``front_end_process.FrontEndProcess``) and hands the results to ``record_pose`` and ``apply``;
 * ``train`` runs optimiser steps on the replay buffer, ``consolidate`` the final ones;
-* ``local_mesh`` / ``full_mesh`` mesh a frozen snapshot of the field, so meshing never blocks
-  training for long; ``save_*`` / ``from_checkpoint`` write and read files.
+* ``local_mesh`` (a box around the sensor, by block) / ``full_mesh`` mesh a frozen snapshot of
+  the field, so meshing never blocks training for long; ``save_*`` / ``from_checkpoint`` write
+  and read files.
 
 The offline path (``process``) ingests each scan and then runs ``trainer.steps_per_scan`` steps; the
 node ingests every scan as it comes and trains continuously on a time budget.
@@ -33,7 +34,7 @@ from .device import pick_device
 from .field import NeuralSDF
 from .front_end import FrontEnd
 from .ingest import ScanUpdate
-from .mesher import Mesher
+from .mesher import Mesher, by_block
 from .refine import refine_mesh
 from .sampling import SURFACE
 from .submaps import RegionalField, Submaps
@@ -224,20 +225,30 @@ class Mapper:
         verts, _ = refine_mesh(mesh.vertices, mesh.faces, self.cfg.refine)
         return trimesh.Trimesh(verts, mesh.faces, process=False)
 
-    def local_mesh(self, refine: bool = True, resolution: float = 0.0) -> trimesh.Trimesh:
-        """Re-mesh around the latest sensor position, merged with the cached rest of the map;
-        ``resolution`` (m), when set, is that of a separate display mesh (a grid twice as coarse
-        costs an eighth of the field queries), not of the saved one."""
+    def local_mesh(self, refine: bool = True, resolution: float = 0.0) -> tuple[dict, set]:
+        """Re-mesh the box around the latest sensor position (from a snapshot of that box only:
+        the cost grows with the box, not with the map). Returns ({block key: (vertices (V,3) m,
+        faces (F,3))} of the box's blocks, refined together with the ring of cached blocks around
+        them; the keys of the box's blocks that no longer hold a mesh). ``resolution`` (m), when
+        set, is that of a separate display mesher (a grid twice as coarse costs an eighth of the
+        field queries), not of the saved mesh."""
         center = self.poses[-1][1][:3, 3] if self.poses else np.zeros(3)
-        snapshot = self.snapshot()
         with self._mesh_lock:
             mesher = self.mesher
             if resolution > 0 and resolution != self.cfg.mesher.resolution:
                 if self._display is None or self._display.res != resolution:
                     self._display = Mesher(dataclasses.replace(self.cfg.mesher, resolution=resolution))
                 mesher = self._display
-            mesh = mesher.update(snapshot, center)
-        return self.refine(mesh) if refine else mesh
+            reach = mesher.cfg.local_radius + mesher.block_size + self.trainer.field.octree.leaf_size
+            snapshot = self.snapshot(center - reach, center + reach)
+            meshed, gone = mesher.update(snapshot, center)
+            keys = sorted(meshed)
+            mesh, owner = mesher.assemble(keys + mesher.neighbours(keys))
+        if refine:
+            mesh = self.refine(mesh)
+        kept = owner < len(keys)  # the ring only steadies the refinement at the box's border
+        blocks = by_block(mesh.vertices, mesh.faces[kept], owner[kept], keys)
+        return blocks, gone | (set(keys) - set(blocks))
 
     def full_mesh(self, refine: bool = True, live: bool = False, progress=None) -> trimesh.Trimesh:
         """The whole map at full resolution (also refreshes the local cache). ``live``: mesh the
@@ -254,9 +265,10 @@ class Mapper:
                 mesh = self.mesher.full_mesh(field, progress)
         return self.refine(mesh) if refine else mesh
 
-    def snapshot(self):
-        """A frozen copy of the field (``NeuralSDF``), taken between two steps."""
-        return self.trainer.snapshot()
+    def snapshot(self, lo=None, hi=None):
+        """A frozen copy of the field (``NeuralSDF``), taken between two steps; with a box
+        [lo, hi] (3,) m, of the leaves overlapping it only."""
+        return self.trainer.snapshot(lo, hi)
 
     def mesh_seconds(self, live: bool = False) -> float:
         """About how long ``save_mesh`` would take now (s), from a sample of blocks meshed

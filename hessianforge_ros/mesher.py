@@ -10,8 +10,9 @@ also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``f
 metres of some ray crossed before its hit (deep behind a surface, where only behind-surface samples
 reach, the field may turn positive again and would give a second, inverted surface).
 
-``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the timer's
-cheap path), ``full_mesh`` re-meshes everything (the save service).
+``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the node's
+cheap path: its cost grows with the box, not with the map), ``full_mesh`` re-meshes everything (the
+save service); ``assemble`` welds cached blocks into one mesh.
 """
 from __future__ import annotations
 
@@ -52,6 +53,18 @@ def _any_corner(mask: np.ndarray) -> np.ndarray:
 
 def _empty():
     return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+
+
+def by_block(vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray, keys) -> dict:
+    """A mesh (V,3) m, (F,3) cut back into blocks: {keys[i]: (vertices (V_i,3), faces (F_i,3))}
+    for the faces whose ``owner`` (F,) is i (blocks without faces omitted)."""
+    order = np.argsort(owner, kind="stable")
+    present, starts = np.unique(owner[order], return_index=True)
+    out = {}
+    for i, group in zip(present, np.split(order, starts[1:])):
+        used, local = np.unique(faces[group], return_inverse=True)
+        out[keys[i]] = (vertices[used], local.reshape(-1, 3))
+    return out
 
 
 class Mesher:
@@ -172,28 +185,32 @@ class Mesher:
         return (time.perf_counter() - started) / len(pick) * len(blocks)
 
     # ------------------------------------------------------------------ assembly
-    def _assemble(self) -> trimesh.Trimesh:
-        parts = list(self.cache.values())
+    def assemble(self, keys=None) -> tuple[trimesh.Trimesh, np.ndarray]:
+        """The cached meshes of the blocks ``keys`` (every cached block when None) as one welded
+        mesh, small components dropped; and (F,) int per face, the position in ``keys`` (or in
+        the cache's order) of the block it came from."""
+        keys = list(self.cache) if keys is None else [k for k in keys if k in self.cache]
+        parts = [self.cache[k] for k in keys]
         if not parts:
-            return trimesh.Trimesh(*_empty(), process=False)
+            return trimesh.Trimesh(*_empty(), process=False), np.zeros(0, dtype=np.int64)
         offsets = np.cumsum([0] + [p[0].shape[0] for p in parts[:-1]])
         verts = np.concatenate([p[0] for p in parts])
         faces = np.concatenate([p[1] + o for p, o in zip(parts, offsets)])
+        owner = np.repeat(np.arange(len(parts)), [len(p[1]) for p in parts])
         # Vertices on shared block faces come from the same grid samples: weld them in grid units.
         key = np.round(verts / self.res * 1024.0).astype(np.int64)
         _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
         verts, faces = verts[first], inverse.reshape(-1)[faces]
-        faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
-        return self._drop_small_components(verts, faces)
-
-    def _drop_small_components(self, verts, faces) -> trimesh.Trimesh:
+        keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+        faces, owner = faces[keep], owner[keep]
         mesh = trimesh.Trimesh(verts, faces, process=False)
         if self.cfg.min_component_faces > 0 and len(faces):
             labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
-            sizes = np.bincount(labels)
-            mesh.update_faces(sizes[labels] >= self.cfg.min_component_faces)
+            big = np.bincount(labels)[labels] >= self.cfg.min_component_faces
+            mesh.update_faces(big)
             mesh.remove_unreferenced_vertices()
-        return mesh
+            owner = owner[big]
+        return mesh, owner
 
     def full_mesh(self, field: NeuralSDF, progress=None) -> trimesh.Trimesh:
         """Re-mesh every allocated block (refreshes the cache) and return the whole map's mesh
@@ -204,17 +221,29 @@ class Mesher:
         # each a few times, not once per group)
         order = np.argsort(morton.encode_array(blocks), kind="stable")
         self.cache = self.mesh_blocks(field, blocks[order], progress)
-        return self._assemble()
+        return self.assemble()[0]
 
-    def update(self, field: NeuralSDF, center) -> trimesh.Trimesh:
-        """Re-mesh the blocks within ``local_radius`` of ``center`` (3,) m, keep the rest cached."""
+    def update(self, field: NeuralSDF, center) -> tuple[dict, set]:
+        """Re-mesh the blocks within ``local_radius`` of ``center`` (3,) m, keep the rest cached.
+        Returns (the box's block meshes, as ``mesh_blocks``; the keys of the box's blocks that
+        held a mesh and hold none now). ``field`` need only hold the leaves within
+        ``local_radius`` plus a block of ``center``."""
         r = self.cfg.local_radius
         center = np.asarray(center, dtype=float)
         blocks = self.blocks(field, center - r, center + r)
-        for key in [k for k in self.cache if self._in_box(k, center - r, center + r)]:
+        before = {k for k in self.cache if self._in_box(k, center - r, center + r)}
+        for key in before:
             del self.cache[key]
-        self.cache.update(self.mesh_blocks(field, blocks))
-        return self._assemble()
+        meshed = self.mesh_blocks(field, blocks)
+        self.cache.update(meshed)
+        return meshed, before - set(meshed)
+
+    def neighbours(self, keys) -> list[tuple[int, int, int]]:
+        """The cached blocks next to (26-neighbourhood) the blocks ``keys``, not among them."""
+        inside = set(keys)
+        ring = {(i + di, j + dj, k + dk) for i, j, k in inside
+                for di in (-1, 0, 1) for dj in (-1, 0, 1) for dk in (-1, 0, 1)}
+        return sorted(key for key in ring - inside if key in self.cache)
 
     def _in_box(self, key, lo, hi) -> bool:
         b_lo = np.asarray(key) * self.block_size

@@ -44,7 +44,7 @@ problem; odometry or training errors are counted and logged the same way.
 
 Every ``node.status_period`` seconds one status line is logged::
 
-    status: scans 97 received, 96 ingested (12 thinned), 0 dropped, 0 malformed, 0 failed, 1 in flight | front end 78 ms a scan, share 0.84 | training 12.1 steps/s, 1170 steps | memory 210.3 MB (octree 41.2 MB) | mesh 25651 vertices, 35391 faces
+    status: scans 97 received, 96 ingested (12 thinned), 0 dropped, 0 malformed, 0 failed, 1 in flight | front end 78 ms a scan, share 0.84 | training 12.1 steps/s, 1170 steps | memory 210.3 MB (octree 41.2 MB; regions 9 in it, 0 on disk) | mesh 25651 vertices, 35391 faces (0.8 s a local mesh)
 
 ``received`` counts every PointCloud2 that arrived, so received = ingested + dropped + malformed +
 failed + in flight. ``failed`` are odometry failures, scans with no point in the odometry range,
@@ -99,6 +99,7 @@ from .workers import MeshWorker, Pacer, Throttle, TrainingWorker
 
 NODE_NAME = "mapper"
 FRONT_END_START_S = 120.0  # seconds the front-end process may take to start
+HEIGHT_SAMPLES = 100_000  # mesh vertices the height colours' span is taken from
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -131,8 +132,7 @@ class MapperNode(MapFiles, Node):
         self.mesh_size = (0, 0)
         self._ids = itertools.count()
         self._stamps: dict[int, tuple[Time, float]] = {}  # scan id -> (header stamp, seconds)
-        mesh_grid = self.cfg.node.mesh_resolution or self.cfg.mesher.resolution
-        self.tiles = MeshTiles.for_mesher(self.cfg.mesher.block_cells, mesh_grid)
+        self.tiles = MeshTiles.for_mesher(self.cfg.node.mesh_resolution or self.cfg.mesher.resolution)
         self._heights = (0.0, 1.0)  # the span of the mesh's height colours (m)
         self._subscribers = 0  # to ~/mesh at the latest meshing
         self._meshed_at_steps = -1
@@ -268,7 +268,8 @@ class MapperNode(MapFiles, Node):
                 f"share {self.pacer.share:.2f} | training {stats.steps_per_second():.1f} steps/s, "
                 f"{stats.steps} steps | memory {sum(memory.values()) / 2**20:.1f} MB (octree "
                 f"{memory['octree'] / 2**20:.1f} MB; regions {regions['regions_resident']} in it, "
-                f"{regions['regions_swapped']} on disk) | mesh {vertices} vertices, {faces} faces")
+                f"{regions['regions_swapped']} on disk) | mesh {vertices} vertices, {faces} faces "
+                f"({self.meshing.last_seconds:.1f} s a local mesh)")
 
     def log_status(self) -> None:
         try:
@@ -412,10 +413,10 @@ class MapperNode(MapFiles, Node):
         steps = self.mapper.stats.steps
         changed, removed = {}, set()
         if steps != self._meshed_at_steps:
-            mesh = self.mapper.local_mesh(resolution=self.cfg.node.mesh_resolution)
-            changed, removed = self.tiles.update(mesh.vertices, mesh.faces)
-            self._heights = height_range(self.tf.frames.to_odom(mesh.vertices))
-            self.mesh_size = (len(mesh.vertices), len(mesh.faces))
+            blocks, gone = self.mapper.local_mesh(resolution=self.cfg.node.mesh_resolution)
+            changed, removed = self.tiles.update(blocks, gone)
+            self._heights = height_range(self.tf.frames.to_odom(self.tiles.sample_vertices(HEIGHT_SAMPLES)))
+            self.mesh_size = self.tiles.size()
             self._meshed_at_steps = steps
         if whole:
             changed = self.tiles.current

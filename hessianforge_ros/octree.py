@@ -340,6 +340,24 @@ class FeatureOctree(nn.Module):
             sources.append(rows)
         return out, sources
 
+    def part(self, lo, hi) -> "FeatureOctree":
+        """An independent octree (features without gradients) of the leaves overlapping the box
+        [lo, hi] (3,) m and the seen-free marks there: inside those leaves it answers as this one
+        does, for a fraction of a copy of the map (meshing a box around the sensor)."""
+        w = self.leaf_size
+        lo = torch.as_tensor(lo, dtype=torch.float64, device=self.device_)
+        hi = torch.as_tensor(hi, dtype=torch.float64, device=self.device_)
+
+        def near(codes: torch.Tensor) -> torch.Tensor:
+            ijk = morton.decode(codes).double()
+            return (((ijk + 1) * w >= lo) & (ijk * w <= hi)).all(dim=1)
+        ids = self.leaves.values[near(self.leaves.keys)]
+        state, _ = self.part_state(ids, self.seen.keys[near(self.seen.keys)])
+        twin = FeatureOctree.from_state(state, self.device_)
+        for p in twin.features:
+            p.requires_grad_(False)
+        return twin
+
     def drop(self, ids: torch.Tensor, seen: torch.Tensor) -> list[torch.Tensor]:
         """Free the leaves ``ids`` (K,), the corners no other leaf uses and the seen-free codes
         ``seen`` (S,). Leaf ids and feature rows are renumbered in their order; returns per level

@@ -339,10 +339,11 @@ class Trainer:
         return losses
 
     # ------------------------------------------------------------------ outputs
-    def snapshot(self) -> NeuralSDF:
-        """A frozen copy of the current field (consistent: taken between two steps)."""
+    def snapshot(self, lo=None, hi=None) -> NeuralSDF:
+        """A frozen copy of the current field (consistent: taken between two steps); with a box
+        [lo, hi] (3,) m, of the leaves overlapping it only."""
         with self.lock:
-            return self.field.frozen_copy()
+            return self.field.frozen_copy(lo, hi)
 
     def memory_bytes(self) -> dict[str, int]:
         """Bytes held per part: octree (features and tables), Adam's moments, replay buffer."""

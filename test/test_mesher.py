@@ -344,17 +344,30 @@ def test_update_remeshes_only_near_the_center(scene_field):
     far = set(before) - near
     assert near and len(far) > len(near)
 
-    again = mesher.update(scene_field, center)
+    meshed, gone = mesher.update(scene_field, center)
+    assert set(meshed) | gone == near and not set(meshed) & gone
     assert all(mesher.cache[k] is before[k] for k in far)
     assert all(mesher.cache[k] is not before[k] for k in near if k in mesher.cache)
+    again = mesher.assemble()[0]
     assert same_mesh(again, first)
     assert same_mesh(mesher.full_mesh(scene_field), again)
+
+    # the box meshed from a field holding only the leaves near it: the same blocks
+    local = ExactField(cfg)
+    reach = 2.0 + size + cfg.octree.leaf_size
+    local.octree = scene_field.octree.part(center - reach, center + reach)
+    assert 0 < local.octree.num_leaves() < 0.5 * scene_field.octree.num_leaves()
+    from_part, gone_part = Mesher(cfg.mesher).update(local, center)
+    assert set(from_part) == set(meshed) and not gone_part
+    for key, (vertices, faces) in meshed.items():
+        assert np.array_equal(from_part[key][0], vertices) and np.array_equal(from_part[key][1], faces)
 
     # a changed field: only the blocks near the center follow it, until the next full mesh
     scene_field.offset = -0.03  # the surface moves 3 cm into free space
     try:
         mesher.cache = dict(before)
-        moved = mesher.update(scene_field, center)
+        mesher.update(scene_field, center)
+        moved = mesher.assemble()[0]
         assert all(mesher.cache[k] is before[k] for k in far)
         remeshed = [k for k in near if k in mesher.cache]
         assert remeshed
@@ -374,8 +387,9 @@ def test_update_adds_newly_allocated_blocks():
     mesher.full_mesh(field)
     known = set(mesher.cache)
     allocate_from_scans(field, cfg, origins=ORIGINS[2:], max_range=5.0)
-    mesh = mesher.update(field, ORIGINS[2])
-    assert set(mesher.cache) - known  # blocks around the new origin were meshed
+    meshed, _ = mesher.update(field, ORIGINS[2])
+    assert set(meshed) - known and set(meshed) <= set(mesher.cache)  # blocks around the new origin
+    mesh = mesher.assemble()[0]
     assert known <= set(mesher.cache)  # and the old ones kept
     assert (mesh.vertices[:, 0] > 3.0).sum() > 100 and (mesh.vertices[:, 0] < -3.0).sum() > 100
 
@@ -424,7 +438,8 @@ def test_empty_field_gives_an_empty_mesh():
     mesher = Mesher(cfg.mesher)
     field = NeuralSDF(cfg.octree, cfg.decoder)
     assert mesher.blocks(field).shape == (0, 3)
-    for mesh in (mesher.full_mesh(field), mesher.update(field, [0.0, 0.0, 0.0])):
+    assert mesher.update(field, [0.0, 0.0, 0.0]) == ({}, set())
+    for mesh in (mesher.full_mesh(field), mesher.assemble()[0]):
         assert mesh.vertices.shape == (0, 3) and mesh.faces.shape == (0, 3)
     assert mesher.cache == {}
 

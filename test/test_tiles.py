@@ -18,50 +18,53 @@ def grid_mesh(nx: int, ny: int, spacing: float = 0.5, z=None) -> trimesh.Trimesh
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
-def test_tiles_hold_every_triangle_once_with_stable_ids():
-    mesh = grid_mesh(16, 8)  # 8 m x 4 m in 2 m tiles: 4 x 2 tiles
-    tiles = MeshTiles(2.0)
-    changed, removed = tiles.update(mesh.vertices, mesh.faces)
-    assert len(changed) == 8 and not removed
-    assert sum(len(f) for _, f in changed.values()) == len(mesh.faces)
-    for vertices, faces in changed.values():  # each tile's triangles lie in its 2 m square
-        centroids = vertices[faces].mean(axis=1)
-        assert np.ptp(np.floor(centroids[:, :2] / 2.0), axis=0).max() == 0
-    again, removed = tiles.update(mesh.vertices, mesh.faces)
+def by_square(mesh: trimesh.Trimesh, edge: float = 2.0) -> dict:
+    """The mesh cut into blocks of ``edge`` m by face centroid, as the mesher's blocks hold it."""
+    block = np.floor(mesh.triangles_center / edge).astype(int)
+    out = {}
+    for key in {tuple(b) for b in block}:
+        faces = mesh.faces[(block == key).all(axis=1)]
+        used, local = np.unique(faces, return_inverse=True)
+        out[key] = (mesh.vertices[used], local.reshape(-1, 3))
+    return out
+
+
+def test_tiles_keep_their_ids_and_only_changed_blocks_are_sent():
+    tiles = MeshTiles()
+    blocks = by_square(grid_mesh(16, 8))  # 8 m x 4 m: 4 x 2 blocks
+    changed, removed = tiles.update(blocks)
+    assert len(changed) == 8 and not removed and tiles.size()[1] == 2 * 16 * 8
+    ids = {key: tile for tile, (v, f) in changed.items() for key in blocks if blocks[key][0] is v}
+    assert sorted(ids.values()) == list(range(8))
+    again, removed = tiles.update(blocks)
     assert again == {} and removed == set()  # nothing changed, nothing sent
 
-
-def test_only_the_tiles_that_changed_are_sent_and_gone_ones_removed():
-    mesh = grid_mesh(16, 8)
-    tiles = MeshTiles(2.0)
-    first, _ = tiles.update(mesh.vertices, mesh.faces)
-    ids = {tuple(np.floor(v[f].mean(axis=1)[0, :2] / 2.0).astype(int)): t for t, (v, f) in first.items()}
     z = np.zeros((17, 9))
-    z[0:3, 0:3] = 0.1  # a bump in the first tile only (x, y < 1 m)
-    bumped = grid_mesh(16, 8, z=z)
-    changed, removed = tiles.update(bumped.vertices, bumped.faces)
-    assert set(changed) == {ids[(0, 0)]} and not removed
-    # the mesh loses its last metres in x: the tiles there are removed, their ids never reused
-    shorter = grid_mesh(12, 8, z=z[:13])
-    changed, removed = tiles.update(shorter.vertices, shorter.faces)
-    assert removed == {ids[(3, 0)], ids[(3, 1)]} and not changed
-    back, _ = tiles.update(bumped.vertices, bumped.faces)
-    assert set(back) == {ids[(3, 0)], ids[(3, 1)]}
-    assert set(tiles.current) == set(first)
+    z[0:3, 0:3] = 0.1  # a bump in the first block only (x, y < 1 m)
+    bumped = by_square(grid_mesh(16, 8, z=z))
+    changed, removed = tiles.update({(0, 0, 0): bumped[(0, 0, 0)], (1, 0, 0): bumped[(1, 0, 0)]})
+    assert set(changed) == {ids[(0, 0, 0)]} and not removed
+    # blocks that lost their mesh are removed, their ids never reused; the others stay
+    changed, removed = tiles.update({}, gone=[(3, 0, 0), (3, 1, 0), (9, 9, 9)])
+    assert removed == {ids[(3, 0, 0)], ids[(3, 1, 0)]} and not changed
+    assert len(tiles.current) == 6
+    back, _ = tiles.update({(3, 0, 0): blocks[(3, 0, 0)]})
+    assert set(back) == {ids[(3, 0, 0)]}
+    assert len(tiles.sample_vertices(20)) < tiles.size()[0] and len(tiles.sample_vertices(10**6)) == tiles.size()[0]
 
 
 def test_a_tile_that_moved_less_than_the_tolerance_is_not_sent_again():
     mesh = grid_mesh(16, 8)
-    tiles = MeshTiles(2.0, tolerance=0.01)
-    tiles.update(mesh.vertices, mesh.faces)
+    tiles = MeshTiles(tolerance=0.01)
+    tiles.update(by_square(mesh))
     sent = {t: v.copy() for t, (v, _) in tiles.current.items()}
     jitter = np.random.default_rng(0).normal(0.0, 1e-4, mesh.vertices.shape)  # training's drift
-    changed, removed = tiles.update(mesh.vertices + jitter, mesh.faces)
+    changed, removed = tiles.update(by_square(trimesh.Trimesh(mesh.vertices + jitter, mesh.faces, process=False)))
     assert changed == {} and removed == set()
     assert all(np.array_equal(tiles.current[t][0], v) for t, v in sent.items())  # the sent ones kept
     z = np.zeros((17, 9))
-    z[14:, 6:] = 0.05  # a 5 cm step in the far corner: one tile
-    changed, _ = tiles.update(grid_mesh(16, 8, z=z).vertices, mesh.faces)
+    z[14:, 6:] = 0.05  # a 5 cm step in the far corner: one block
+    changed, _ = tiles.update(by_square(grid_mesh(16, 8, z=z)))
     assert len(changed) == 1
 
 
@@ -73,8 +76,8 @@ def test_tile_markers_add_and_delete_by_tile_id_with_one_colour_scale():
 
     z = np.linspace(0.0, 1.5, 17)[:, None] * np.ones((1, 9))
     mesh = grid_mesh(16, 8, z=z)
-    tiles = MeshTiles(2.0)
-    changed, _ = tiles.update(mesh.vertices, mesh.faces)
+    tiles = MeshTiles()
+    changed, _ = tiles.update(by_square(mesh))
     markers = tiles_to_markers(changed, {99}, "map", 1.5, height_range(mesh.vertices))
     adds = [m for m in markers.markers if m.action == Marker.ADD]
     assert sorted(m.id for m in adds) == sorted(changed)

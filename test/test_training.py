@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
@@ -128,6 +129,48 @@ def test_snapshot_is_independent_of_further_training():
     mapper.train(5)
     assert torch.allclose(snap.query(q)[0], before, equal_nan=True)
     assert not torch.allclose(mapper.trainer.field.query(q)[0], before, equal_nan=True)
+
+
+def test_the_local_mesh_is_the_whole_maps_mesh_in_the_box_made_from_a_snapshot_of_the_box():
+    mapper = engine(**{"loss.hessian_mode": "off", "mesher.local_radius": 2.0,
+                       "mesher.resolution": 0.1, "mesher.block_cells": 16})
+    for origin in TRAJECTORY[1:4]:
+        noisy, _ = scenes.scan(origin, noise=0.01, max_range=6.0)
+        mapper.integrate(noisy, origin, steps=10)
+    center = TRAJECTORY[2]
+    pose = np.eye(4)
+    pose[:3, 3] = center
+    mapper.record_pose(0.0, pose)
+
+    # the box's snapshot answers as the whole field does in the box's leaves, for a part of the map
+    whole = mapper.snapshot()
+    box = mapper.snapshot(center - 2.0, center + 2.0)
+    assert 0 < box.octree.num_leaves() < 0.5 * whole.octree.num_leaves()
+    q = torch.from_numpy(center + np.random.default_rng(1).uniform(-2.0, 2.0, (4000, 3))).float()
+    inside = box.octree.inside(q)
+    assert inside.float().mean() > 0.05 and torch.equal(inside, whole.octree.inside(q) & inside)
+    assert torch.equal(box.query(q[inside])[0], whole.query(q[inside])[0])
+
+    reference = mapper.full_mesh(refine=False)  # every block cached
+    blocks, gone = mapper.local_mesh(refine=False)
+    mesher = mapper.mesher
+    assert blocks and set(blocks) < set(mesher.cache)  # the box, not the map
+    lo, hi = center - 2.0, center + 2.0
+    assert all(np.all((np.array(k) + 1) * mesher.block_size >= lo) and np.all(np.array(k) * mesher.block_size <= hi)
+               for k in set(blocks) | gone)
+    local = np.concatenate([v[f] for v, f in blocks.values()]).reshape(-1, 9)
+    near = reference.vertices[reference.faces].reshape(-1, 9)
+    block_of = np.floor(reference.vertices[reference.faces].mean(axis=1) / mesher.block_size).astype(int)
+    near = near[[tuple(b) in blocks for b in block_of]]
+    assert len(local) == len(near)
+    assert np.array_equal(np.unique(local.round(6), axis=0), np.unique(near.round(6), axis=0))
+
+    # refined with the ring of blocks around the box, the box's vertices move as in the whole mesh
+    refined, _ = mapper.local_mesh(refine=True)
+    whole_refined = mapper.full_mesh(refine=True)
+    local = np.concatenate([v for v, _ in refined.values()])
+    distance, _ = cKDTree(whole_refined.vertices).query(local)
+    assert np.percentile(distance, 99) < 1e-4
 
 
 def test_a_map_continued_from_its_checkpoint_trains_on_as_if_never_stopped(tmp_path):
