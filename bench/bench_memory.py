@@ -14,7 +14,9 @@ LiDAR at 10 Hz, 2 cm range noise, speed easing in and out at the ends (up to ~13
 2. The installed node, fed the same scans live at 10 Hz over DDS, its mesh subscribed (so it
    meshes), ``--laps`` times over (a soak: the same street again and again, the map no longer
    growing): every 10 s its resident memory (node and front end), its thread count and its
-   status line; stopped with SIGINT, it saves.
+   status line; stopped with SIGINT, it saves. Peaks (sampled every 0.25 s) are given while
+   driving and while shutting down, of all resident memory and of the anonymous part (without
+   the pages of mapped files: a checkpoint maps the region files it copies).
 
 Prints both tables with the growth per km out and per km back, and writes DIR/memory.json,
 DIR/memory.md and DIR/memory.png (atomically).
@@ -188,8 +190,17 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
             return float("nan")
         t = (latest["stamp"] - 100.0) % (count / LIDAR.rate)
         return float(np.linalg.norm(latest["xyz"] - (first @ trajectory.pose(t))[:3, 3]))
-    rows, peak, stop = [], 0.0, threading.Event()
+    rows, stop = [], threading.Event()
     published = [0]
+    phase = ["drive"]
+    peaks = {f"{p}_{f}": 0.0 for p in ("drive", "shutdown") for f in ("VmRSS", "RssAnon")}
+
+    def peak_sampler():
+        while node.poll() is None and not stop.is_set():
+            for field in ("VmRSS", "RssAnon"):
+                key = f"{phase[0]}_{field}"
+                peaks[key] = max(peaks[key], tree_rss_mb(node.pid, field))
+            time.sleep(0.25)
 
     def sampler():
         while not stop.wait(NODE_SAMPLE_S):
@@ -197,6 +208,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
             found = STATUS.findall((out / "mapper.log").read_text(errors="replace"))
             status = found[-1] if found else ("0",) * 11
             rows.append({"scan": k, "km": km_at(k), "rss_mb": tree_rss_mb(node.pid),
+                         "anon_mb": tree_rss_mb(node.pid, "RssAnon"),
                          "threads": int(rss_field(node.pid, "Threads")), "received": int(status[0]),
                          "ingested": int(status[1]), "dropped": int(status[3]), "steps": int(status[10]),
                          "drift_m": drift()})
@@ -210,6 +222,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
             time.sleep(0.2)
         time.sleep(2.0)
         threading.Thread(target=sampler, daemon=True).start()
+        threading.Thread(target=peak_sampler, daemon=True).start()
         t0 = time.monotonic()
         for k in range(total):
             cloud = clouds[k % count]
@@ -218,11 +231,11 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
             time.sleep(max(0.0, due - time.monotonic()))
             publisher.publish(cloud)
             published[0] = k + 1
-            peak = max(peak, tree_rss_mb(node.pid)) if k % 10 == 0 else peak
         drive_s = time.monotonic() - t0
         time.sleep(1.0)
+        phase[0] = "shutdown"
+        stop_s, _ = stop_node(node, 0.0, 600.0)
         stop.set()
-        stop_s, peak = stop_node(node, peak, 600.0)
     finally:
         stop.set()
         if node.poll() is None:
@@ -232,7 +245,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
     _, s = last_status(node, out / "mapper.log")
     return {"rows": rows, "scans": total, "laps": laps, "received": int(s[0]), "ingested": int(s[1]),
             "dropped": int(s[3]), "failed": int(s[5]), "drive_s": drive_s, "stop_to_exit_s": stop_s,
-            "peak_rss_mb": peak}
+            "peak_mb": peaks}
 
 
 def report(result: dict) -> str:
@@ -261,14 +274,18 @@ def report(result: dict) -> str:
         n = result["node"]
         laps = n.get("laps", 1)
         o, b = growth(n["rows"], "rss_mb", half if laps == 1 else km)
+        pk = n["peak_mb"]
         parts = ("out", "back") if laps == 1 else ("the first lap", "the later laps")
         lines += [f"node: {laps} lap(s), {n['received']} of {n['scans']} scans received, {n['ingested']} "
-                  f"ingested, {n['dropped']} dropped; peak resident {n['peak_rss_mb']:.0f} MB (node and front "
-                  f"end); {o:.1f} MB per km {parts[0]}, {b:.1f} MB per km {parts[1]}; SIGINT -> exit "
+                  f"ingested, {n['dropped']} dropped; peak resident (node and front end) "
+                  f"{pk['drive_VmRSS']:.0f} MB driving ({pk['drive_RssAnon']:.0f} MB anonymous), "
+                  f"{pk['shutdown_VmRSS']:.0f} MB shutting down ({pk['shutdown_RssAnon']:.0f} MB anonymous); "
+                  f"{o:.1f} MB per km {parts[0]}, {b:.1f} MB per km {parts[1]}; SIGINT -> exit "
                   f"{n['stop_to_exit_s']:.1f} s", ""]
-        lines += ["| scan | km | resident MB | threads | received | ingested | dropped | steps | drift m |",
-                  "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-        lines += [f"| {r['scan']} | {r['km']:.2f} | {r['rss_mb']:.0f} | {r['threads']} | {r['received']} | "
+        lines += ["| scan | km | resident MB | anonymous MB | threads | received | ingested | dropped | steps | drift m |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['scan']} | {r['km']:.2f} | {r['rss_mb']:.0f} | {r.get('anon_mb', float('nan')):.0f} | "
+                  f"{r['threads']} | {r['received']} | "
                   f"{r['ingested']} | {r['dropped']} | {r['steps']} | {r.get('drift_m', float('nan')):.2f} |"
                   for r in n["rows"]]
     return "\n".join(lines) + "\n"

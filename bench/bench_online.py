@@ -64,8 +64,9 @@ def ros_env(domain: int) -> dict:
     return env
 
 
-def tree_rss_mb(pid: int) -> float:
-    """Resident memory (MB) of a process and its children."""
+def tree_rss_mb(pid: int, field: str = "VmRSS") -> float:
+    """Resident memory (MB) of a process and its children: all of it (``VmRSS``), or only its
+    anonymous memory (``RssAnon``: without the pages of files it maps, which the kernel can drop)."""
     total = 0
     pids = [pid]
     try:
@@ -76,7 +77,7 @@ def tree_rss_mb(pid: int) -> float:
     for p in pids:
         try:
             for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     total += int(line.split()[1])
         except OSError:
             pass
