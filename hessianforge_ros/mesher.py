@@ -82,30 +82,43 @@ class Mesher:
     # ------------------------------------------------------------------ blocks
     def blocks(self, field: NeuralSDF, lo=None, hi=None) -> np.ndarray:
         """(K,3) int block coordinates overlapping allocated leaves, optionally inside the box [lo, hi] (m)."""
-        leaves = field.octree.leaf_coords().cpu().numpy()
         w = field.octree.leaf_size
-        if lo is not None and leaves.shape[0]:  # only the leaves of blocks that can touch the box
-            reach = self.block_size
-            near = np.all(((leaves + 1) * w >= np.asarray(lo) - reach) & (leaves * w <= np.asarray(hi) + reach),
-                          axis=1)
-            leaves = leaves[near]
-        if leaves.shape[0] == 0:
+        found = []
+        for leaves in field.octree.leaf_coord_parts():  # in parts: a large map's spans are GBs
+            leaves = leaves.cpu().numpy()
+            if lo is not None and leaves.shape[0]:  # only the leaves of blocks that can touch the box
+                reach = self.block_size
+                near = np.all(((leaves + 1) * w >= np.asarray(lo) - reach)
+                              & (leaves * w <= np.asarray(hi) + reach), axis=1)
+                leaves = leaves[near]
+            if leaves.shape[0]:
+                found.append(self._distinct(self._spans(leaves, w)))
+        if not found:
             return np.zeros((0, 3), dtype=np.int64)
-        first = np.floor(leaves * w / self.block_size).astype(np.int64)
-        last = np.floor(((leaves + 1) * w - 1e-9) / self.block_size).astype(np.int64)
-        spans = [first]
-        for axis_mask in range(1, 8):  # a leaf may straddle block borders on each axis
-            pick = np.array([(axis_mask >> a) & 1 for a in range(3)], dtype=bool)
-            spans.append(np.where(pick, last, first))
-        spans = np.concatenate(spans)
-        layout = CellKeys.around(spans)  # distinct blocks by sorting packed keys: np.unique(axis=0)
-        blocks = layout.unpack(sorted_unique(layout.pack(spans)))  # took 0.7 s for a street's leaves
+        blocks = self._distinct(np.concatenate(found))
         if lo is not None:
             b_lo = blocks * self.block_size
             b_hi = b_lo + self.block_size
             keep = np.all((b_hi >= np.asarray(lo)) & (b_lo <= np.asarray(hi)), axis=1)
             blocks = blocks[keep]
         return blocks
+
+    def _spans(self, leaves: np.ndarray, w: float) -> np.ndarray:
+        """(8M,3) the blocks each of the leaves (M,3) of edge ``w`` m overlaps (repeats kept)."""
+        first = np.floor(leaves * w / self.block_size).astype(np.int64)
+        last = np.floor(((leaves + 1) * w - 1e-9) / self.block_size).astype(np.int64)
+        spans = [first]
+        for axis_mask in range(1, 8):  # a leaf may straddle block borders on each axis
+            pick = np.array([(axis_mask >> a) & 1 for a in range(3)], dtype=bool)
+            spans.append(np.where(pick, last, first))
+        return np.concatenate(spans)
+
+    @staticmethod
+    def _distinct(blocks: np.ndarray) -> np.ndarray:
+        """The distinct rows of (K,3) int blocks, by sorting packed keys (np.unique(axis=0) took
+        0.7 s for a street's leaves)."""
+        layout = CellKeys.around(blocks)
+        return layout.unpack(sorted_unique(layout.pack(blocks)))
 
     def _grid(self, block: np.ndarray) -> np.ndarray:
         """((cells+1)^3, 3) float32 grid points of a block (m), in C order of (i, j, k)."""

@@ -271,6 +271,13 @@ class FeatureOctree(nn.Module):
         """(M,3) int64 integer coordinates of the allocated leaf nodes (node i spans [i, i+1) * W)."""
         return morton.decode(self.leaves.keys)
 
+    def leaf_coord_parts(self, size: int = 1 << 20):
+        """``leaf_coords`` in parts of at most ``size`` leaves (what a large map's whole mesh
+        walks without an (M,3) array and its copies)."""
+        keys = self.leaves.keys
+        for start in range(0, keys.numel(), size):
+            yield morton.decode(keys[start:start + size])
+
     def num_leaves(self) -> int:
         return len(self.leaves)
 

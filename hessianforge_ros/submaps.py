@@ -245,7 +245,7 @@ class RegionalField:
     """A field (for :class:`mesher.Mesher`) over the resident map and swapped regions: each point
     is answered by the field of its region, swapped ones loaded on demand (``CACHED_REGIONS`` at
     a time). Offers what the mesher asks of a field: ``octree`` (itself: ``leaf_size``,
-    ``leaf_coords``, ``leaf_state``) and ``query``."""
+    ``leaf_coord_parts``, ``leaf_state``) and ``query``."""
 
     def __init__(self, live: NeuralSDF, swapped: dict[int, Path], shift: int):
         self.live, self.swapped, self.shift = live, dict(swapped), shift
@@ -277,12 +277,12 @@ class RegionalField:
         return [(self.live if key is None else self._field(key), torch.from_numpy(idx))
                 for key, idx in groups.items()]
 
-    def leaf_coords(self) -> torch.Tensor:
-        """(M,3) int64 coordinates of the leaves of every region, resident or swapped."""
-        parts = [self.live.octree.leaf_coords()]
+    def leaf_coord_parts(self, size: int = 1 << 20):
+        """(M_i,3) int64 coordinates of the leaves of every region, resident or swapped, a part at
+        a time (the resident map in parts of at most ``size``, then each swapped region)."""
+        yield from self.live.octree.leaf_coord_parts(size)
         for path in self.swapped.values():
-            parts.append(morton.decode(load_region(path, mmap=True)["field"]["octree"]["leaves"].clone()))
-        return torch.cat(parts)
+            yield morton.decode(load_region(path, mmap=True)["field"]["octree"]["leaves"].clone())
 
     def leaf_state(self, points: torch.Tensor):
         inside = torch.zeros(points.shape[0], dtype=torch.bool)
