@@ -47,7 +47,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from hessianforge_ros import atomic, metrics  # noqa: E402
-from hessianforge_ros.config import load_config, parse_assignments  # noqa: E402
+from hessianforge_ros.config import parse_assignments  # noqa: E402
+from hessianforge_ros.profiles import load_settings  # noqa: E402
 from hessianforge_ros.datasets.kitti import KittiSequence  # noqa: E402
 from hessianforge_ros.datasets.scans import open_scans  # noqa: E402
 from hessianforge_ros.mesher import _CORNERS  # noqa: E402
@@ -175,7 +176,7 @@ def main(argv=None) -> int:
     from quality.rows import simulate
     simulate(args.sim, SimpleNamespace(scene=args.scene, frames=args.frames, seed=args.seed, noise=0.02,
                                        beams=64, columns=2048))
-    cfg = load_config(args.params, overrides=parse_assignments(args.set))
+    cfg, profile = load_settings(args.params, overrides=parse_assignments(args.set))  # as the node reads it
 
     total, scans = open_scans(args.sim, 0, args.frames)
     started = time.perf_counter()
@@ -190,7 +191,8 @@ def main(argv=None) -> int:
     incidence = np.degrees(np.arccos(np.clip(cosine, 0.0, 1.0)))
     missed = distance_to(result.mesh, points) > THRESHOLD
     cause = causes_of(result.mapper, points[missed], hit_d[missed])
-    summary = {"settings": str(args.params), "overrides": args.set, "frames": total, "map_s": map_s,
+    summary = {"settings": str(args.params), "profile": profile, "overrides": args.set, "frames": total,
+               "map_s": map_s,
                "observed_points": int(len(points)), "recall_pct": 100.0 * float(1.0 - missed.mean()),
                "missed_by_cause_pct": {name: 100.0 * float((cause == k).mean()) for k, name in enumerate(CAUSES)},
                "by_range": binned(ranges, RANGES, missed, _spread(cause, missed), "range m"),

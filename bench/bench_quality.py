@@ -43,7 +43,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from hessianforge_ros import atomic, metrics
-from hessianforge_ros.config import load_config, parse_assignments
+from hessianforge_ros.config import parse_assignments
+from hessianforge_ros.profiles import load_settings
 from quality.baselines import TSDF_NOTE
 from quality.report import comparisons, fmt, json_safe, markdown, surface_table, table
 from quality.rows import (CPU_SMALL, ORDER, ROWS, PeakRSS, load_row_mesh, make_rows, previous_rows,
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
     simulated = simulate(sim_dir, args)
     sim_s = time.perf_counter() - t0
 
-    cfg = load_config(args.params, overrides=parse_assignments(CPU_SMALL if args.cpu_small else []))
+    cfg, _ = load_settings(args.params, overrides=parse_assignments(CPU_SMALL if args.cpu_small else []))  # as map reads it
     gt = metrics.load_mesh(sim_dir / "gt_mesh.ply")
     print(f"TSDF row: {TSDF_NOTE}")
 

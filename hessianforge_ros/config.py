@@ -352,7 +352,19 @@ def to_flat(cfg: MapperConfig) -> dict[str, Any]:
 
 def load_config(path: str | Path | None, node_name: str = "mapper",
                 overrides: Mapping[str, Any] | None = None) -> MapperConfig:
-    """Read a ROS 2 params YAML (``/**`` entries first, then ``node_name``'s), apply overrides."""
+    """Read a ROS 2 params YAML (``/**`` entries first, then ``node_name``'s), apply overrides
+    (every other setting at its default; ``profiles.load_settings`` puts the device profile
+    beneath them, as the node does)."""
+    values = {**read_params(path, node_name), **(overrides or {})}
+    try:
+        return config_from_flat(values)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}" if path is not None else str(exc)) from None
+
+
+def read_params(path: str | Path | None, node_name: str = "mapper") -> dict[str, Any]:
+    """The flat settings a ROS 2 params YAML gives (``/**`` entries first, then ``node_name``'s),
+    not yet checked; {} without a file."""
     values: dict[str, Any] = {}
     if path is not None:
         path = Path(path)
@@ -378,11 +390,7 @@ def load_config(path: str | Path | None, node_name: str = "mapper",
         others = [k for k in doc if k not in known]
         if others and not any(k in doc for k in known):
             raise ConfigError(f"{path}: no entry for node {node_name!r} or '/**' (found {others})")
-    values.update(overrides or {})
-    try:
-        return config_from_flat(values)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}" if path is not None else str(exc)) from None
+    return values
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .config import ConfigError
+from .config import ConfigError, MapperConfig, check_setting, config_from_flat, read_params
 
 # Settings each device profile (node.profile) gives the node, beneath the user's own.
 PROFILES: dict[str, dict[str, Any]] = {
@@ -32,3 +32,21 @@ def resolve_profile(name: str, cuda: bool) -> str:
     if name not in PROFILES:
         raise ConfigError(f"node.profile: {name!r} is not one of {['auto', *PROFILES]}")
     return name
+
+
+def load_settings(path, overrides=None, node_name: str = "mapper") -> tuple[MapperConfig, str]:
+    """A params file and overrides resolved as the node resolves them, for the offline tools:
+    every setting's default, over it the device profile ``node.profile`` names (auto: paper
+    with CUDA, cpu without), over that the file's and the overrides' values; so that one params
+    file maps alike live and offline. Returns (the settings, the profile used)."""
+    from .device import pick_device
+
+    values = {**read_params(path, node_name), **(overrides or {})}
+    where = f"{path}: " if path is not None else ""
+    try:
+        wanted = check_setting("node.profile", values.get("node.profile", "auto"))
+        device = check_setting("trainer.device", values.get("trainer.device", "auto"))
+        profile = resolve_profile(wanted, pick_device(device).type == "cuda")
+        return config_from_flat({**PROFILES[profile], **values}), profile
+    except ConfigError as exc:
+        raise ConfigError(f"{where}{exc}") from None

@@ -5,6 +5,10 @@
 # (README, quality figures).
 /**:
   ros__parameters:
+    node:
+      # the paper's defaults beneath these settings, not the CPU profile's (`map` reads params as
+      # the node does: node.profile auto would put the cpu profile beneath on this machine)
+      profile: paper
     decoder:
       hidden_dim: 64
       latent_dim: 16

@@ -89,3 +89,28 @@ def test_command_line_assignments_take_yaml_values_and_name_a_bad_item():
             parse_assignments([item], "--street")
     with pytest.raises(ConfigError, match="not YAML"):
         parse_assignments(["k=[1, 2"])
+
+
+def test_offline_tools_read_params_as_the_node_does_with_the_device_profile_beneath(tmp_path):
+    from hessianforge_ros.profiles import PROFILES, load_settings
+
+    cpu = PROFILES["cpu"]
+    path = write(tmp_path, """
+/**:
+  ros__parameters:
+    node:
+      profile: cpu
+    trainer:
+      steps_per_scan: 3
+""")
+    cfg, profile = load_settings(path, overrides={"sampling.rays_per_scan": 123})
+    assert profile == "cpu"
+    assert cfg.decoder.hidden_dim == cpu["decoder.hidden_dim"] != MapperConfig().decoder.hidden_dim
+    assert cfg.sampling.ray_stratum == cpu["sampling.ray_stratum"]
+    assert cfg.trainer.steps_per_scan == 3 and cfg.sampling.rays_per_scan == 123  # the file's, the override's
+    paper, profile = load_settings(path, overrides={"node.profile": "paper"})
+    assert profile == "paper" and paper.decoder.hidden_dim == MapperConfig().decoder.hidden_dim
+    offline, profile = load_settings(PARAMS / "offline_cpu.yaml")  # its figures: the paper's defaults beneath
+    assert profile == "paper" and offline == load_config(PARAMS / "offline_cpu.yaml")
+    with pytest.raises(ConfigError, match="node.profile"):
+        load_settings(path, overrides={"node.profile": "fast"})

@@ -21,7 +21,7 @@ from pathlib import Path
 
 
 from .. import atomic
-from ..config import ConfigError, describe, load_config, parse_assignments, to_flat
+from ..config import ConfigError, describe, parse_assignments, to_flat
 from ..datasets.scans import open_scans
 
 
@@ -36,7 +36,9 @@ def parse_args(argv):
                "Parameters (set them in the --params YAML, ROS 2 parameter-file format):\n" + describe())
     p.add_argument("sequence", type=Path,
                    help="KITTI-layout sequence folder or rosbag2 (folder or .mcap/.db3)")
-    p.add_argument("--params", type=Path, help="params YAML (e.g. params/kitti.yaml); defaults otherwise")
+    p.add_argument("--params", type=Path,
+                   help="params YAML (e.g. params/kitti.yaml), read as the node reads it: the device "
+                        "profile that node.profile names beneath its values (auto: cpu without CUDA)")
     p.add_argument("--poses", choices=["gt", "odometry"], default="odometry",
                    help="ground-truth poses from the input, or KISS-ICP odometry (default)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -67,7 +69,8 @@ def _peak_gpu_mb() -> float | None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        cfg = load_config(args.params, overrides=parse_assignments(args.set))
+        from ..profiles import load_settings
+        cfg, profile = load_settings(args.params, overrides=parse_assignments(args.set))
     except ConfigError as exc:
         print(f"map: {exc}", file=sys.stderr)
         return 2
@@ -107,10 +110,10 @@ def main(argv=None) -> int:
         "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
         "scan_loss_max": done.scan_max,
         "final_loss_max": mapper.stats.scan_max,
-        "settings": to_flat(cfg),
+        "profile": profile, "settings": to_flat(cfg),
     }
     atomic.write_text(args.out / "run.json", json.dumps(run, indent=2) + "\n")
-    print(json.dumps({k: run[k] for k in ("scans", "steps", "timing", "mesh")}))
+    print(json.dumps({k: run[k] for k in ("scans", "steps", "profile", "timing", "mesh")}))
     return 0
 
 
