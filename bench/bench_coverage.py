@@ -26,7 +26,9 @@ when all of this passes):
 Also per range (from the sensor that saw the nearest hit) and incidence (angle between that ray and
 the ground truth's normal): the observed points, the share missed, and their causes. With the TSDF
 baseline (``bench/quality``'s ray TSDF at the mesher's voxel) scored on the same points, unless
-``--no-tsdf``. Writes DIR/coverage.json, DIR/coverage.md and DIR/coverage.png (top view of the
+``--no-tsdf``; and, as a guard that coverage is not bought with surface where there is none, the
+precision of both (mesh points where the scans looked within 10 cm of the observed ground truth's
+points). Writes DIR/coverage.json, DIR/coverage.md and DIR/coverage.png (top view of the
 missed points by cause).
 """
 from __future__ import annotations
@@ -89,6 +91,18 @@ def distance_to(mesh: trimesh.Trimesh, points: np.ndarray, samples: int = 4_000_
         return np.full(len(points), np.inf)
     on_mesh = metrics.sample_mesh(mesh, samples, seed=1)
     return cKDTree(on_mesh).query(points, workers=-1)[0]
+
+
+def precision_of(mesh: trimesh.Trimesh, truth: np.ndarray, hits: np.ndarray, samples: int = 1_000_000) -> float:
+    """Share (%) of ``samples`` points on ``mesh`` within 0.5 m of a hit (where the scans looked)
+    that lie within 10 cm of the ground-truth points ``truth`` (M,3): a guard that coverage is not
+    bought with surface where there is none (biased down by the spacing of ``truth``, alike for
+    every mesh scored on it)."""
+    if len(mesh.faces) == 0:
+        return float("nan")
+    on_mesh = metrics.sample_mesh(mesh, samples, seed=2)
+    near = np.isfinite(cKDTree(hits).query(on_mesh, distance_upper_bound=0.5, workers=-1)[0])
+    return 100.0 * float((cKDTree(truth).query(on_mesh[near], workers=-1)[0] <= THRESHOLD).mean())
 
 
 def causes_of(mapper, points: np.ndarray, hit_distance: np.ndarray) -> np.ndarray:
@@ -194,6 +208,7 @@ def main(argv=None) -> int:
     summary = {"settings": str(args.params), "profile": profile, "overrides": args.set, "frames": total,
                "map_s": map_s,
                "observed_points": int(len(points)), "recall_pct": 100.0 * float(1.0 - missed.mean()),
+               "precision_pct": precision_of(result.mesh, points, hits),
                "missed_by_cause_pct": {name: 100.0 * float((cause == k).mean()) for k, name in enumerate(CAUSES)},
                "by_range": binned(ranges, RANGES, missed, _spread(cause, missed), "range m"),
                "by_incidence": binned(incidence, INCIDENCES, missed, _spread(cause, missed), "incidence deg")}
@@ -201,9 +216,14 @@ def main(argv=None) -> int:
         from quality.baselines import run_tsdf
         tsdf, _ = run_tsdf(args.sim, cfg, args.out)
         summary["tsdf_recall_pct"] = 100.0 * float((distance_to(tsdf, points) <= THRESHOLD).mean())
-    lines = [f"# Coverage: {args.params.name} {' '.join(args.set)} on {total} scans", "",
+        summary["tsdf_precision_pct"] = precision_of(tsdf, points, hits)
+    lines = [f"# Coverage: {args.params.name} {' '.join(args.set)} on {total} scans of the {args.scene} "
+             f"(profile {profile})", "",
              f"Recall at 10 cm on the observed ground truth: {summary['recall_pct']:.1f} %"
              + (f" (TSDF {summary['tsdf_recall_pct']:.1f} %)" if "tsdf_recall_pct" in summary else "")
+             + f"; precision (to the observed ground truth's {len(points)} points) "
+             f"{summary['precision_pct']:.1f} %"
+             + (f" (TSDF {summary['tsdf_precision_pct']:.1f} %)" if "tsdf_precision_pct" in summary else "")
              + f"; mapping took {map_s:.0f} s.", "",
              "| cause of the missed points | share % |", "|---|---:|"]
     lines += [f"| {name} | {share:.1f} |" for name, share in summary["missed_by_cause_pct"].items()]

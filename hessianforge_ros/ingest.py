@@ -36,7 +36,7 @@ from .config import MapperConfig
 from .normals import ScanNormals
 from .raycast import first_per_cube, moved_keys, ray_cells
 from .voxels import CellKeys, column_bounds
-from .sampling import Samples, pick_rays, sample_rays, valid_rays
+from .sampling import FreshStrata, Samples, pick_rays, sample_rays, valid_rays
 
 @dataclass
 class ScanUpdate:
@@ -96,6 +96,8 @@ class Ingestor:
         self.margin = cfg.mesher.resolution
         self.depth = cfg.mesher.free_side_depth
         self.rng = np.random.default_rng(cfg.trainer.seed)
+        self.strata = (FreshStrata(sc.ray_stratum, 2.0 * sc.max_range)
+                       if sc.fresh_first and sc.ray_stratum > 0 else None)
         self.normals = (ScanNormals(sc.normal_neighbors, sc.min_incidence_cos, sc.normal_map_voxel,
                                     sc.max_range) if sc.labels == "plane" else None)
 
@@ -118,7 +120,9 @@ class Ingestor:
         wanted = sc.rays_per_scan
         if sc.ray_stratum > 0:  # one hit per cube drawn first: rays spread over the surface seen
             pool = traced[first_per_cube(traced, sc.ray_stratum)]
-            drawn = pool[pick_rays(len(pool), wanted, self.rng)]
+            pick = (self.strata.pick(pool, wanted, origin, self.rng) if self.strata is not None
+                    else pick_rays(len(pool), wanted, self.rng))
+            drawn = pool[pick]
         else:
             drawn = hits[pick_rays(len(hits), wanted, self.rng)]
         incidence = self.normals.cosines(drawn, origin, traced) if self.normals is not None else None
@@ -128,17 +132,21 @@ class Ingestor:
         return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), share, origin, clock.seconds)
 
     def memory_bytes(self) -> int:
-        """Bytes of the hit map (points, keys, normal estimates) and its KD-tree's points."""
+        """Bytes of the hit map (points, keys, normal estimates), its KD-tree's points and the
+        cubes rays were drawn from."""
+        strata = 0 if self.strata is None else self.strata.codes.nbytes
         if self.normals is None:
-            return 0
+            return strata
         m = self.normals.map
         total = sum(a.nbytes for a in (m.points, m.keys, m.normals, m.normal_valid, m.normal_range))
-        return total + (0 if self.normals._support is None else 2 * self.normals._support[0].nbytes)
+        return strata + total + (0 if self.normals._support is None else 2 * self.normals._support[0].nbytes)
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict:
         """The random generator and the hit map with its normal estimates (numpy arrays)."""
         out = {"rng": self.rng.bit_generator.state}
+        if self.strata is not None:
+            out["fresh_strata"] = self.strata.codes.copy()
         if self.normals is not None:
             m = self.normals.map
             out.update(hit_map=m.points.copy(), hit_map_normals=m.normals.copy(),
@@ -152,6 +160,8 @@ class Ingestor:
         """Restore :meth:`state`; a map saved before normals were kept (points only) re-estimates them."""
         if "rng" in state:
             self.rng.bit_generator.state = state["rng"]
+        if self.strata is not None and state.get("fresh_strata") is not None:
+            self.strata.codes = np.asarray(state["fresh_strata"], dtype=np.int64)
         if self.normals is None or state.get("hit_map") is None:
             return
         self.normals.restore(state)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from . import morton
 from .config import SamplingConfig
 
 SURFACE, FREE = 0, 1
@@ -58,6 +59,38 @@ def pick_rays(count: int, wanted: int, rng: np.random.Generator) -> np.ndarray:
     if count <= wanted:
         return np.arange(count)
     return np.sort(rng.choice(count, wanted, replace=False))
+
+
+class FreshStrata:
+    """The cubes of edge ``edge`` m that rays were drawn from so far (sorted Morton codes): a
+    scan's rays go first to those of its cubes that no scan drew from yet (surface seen briefly,
+    far or grazing, gets its samples the one time it is seen), then at random to the others.
+    Codes farther than ``forget`` m from the sensor are dropped now and then, so that the memory
+    follows the map around the sensor; cubes seen again after that count as fresh."""
+
+    PRUNE_EVERY = 100  # scans
+
+    def __init__(self, edge: float, forget: float):
+        self.edge, self.forget = float(edge), float(forget)
+        self.codes = np.zeros(0, dtype=np.int64)
+        self._scans = 0
+
+    def pick(self, pool: np.ndarray, wanted: int, origin: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Indices (R,), ascending, of ``wanted`` of ``pool`` (P,3) m (one hit per cube) to draw."""
+        cube = morton.encode_array(np.floor(pool / self.edge).astype(np.int64))
+        at = np.minimum(np.searchsorted(self.codes, cube), max(0, len(self.codes) - 1))
+        fresh = np.flatnonzero(self.codes[at] != cube) if len(self.codes) else np.arange(len(pool))
+        if len(fresh) >= wanted:
+            pick = fresh[pick_rays(len(fresh), wanted, rng)]
+        else:
+            rest = np.setdiff1d(np.arange(len(pool)), fresh, assume_unique=True)
+            pick = np.sort(np.concatenate([fresh, rest[pick_rays(len(rest), wanted - len(fresh), rng)]]))
+        self.codes = np.union1d(self.codes, cube[pick])
+        self._scans += 1
+        if self._scans % self.PRUNE_EVERY == 0:
+            centres = (morton.decode_array(self.codes) + 0.5) * self.edge
+            self.codes = self.codes[np.linalg.norm(centres - origin, axis=1) <= self.forget]
+        return pick
 
 
 def sample_rays(hits: np.ndarray, origin: np.ndarray, cfg: SamplingConfig, rng: np.random.Generator,

@@ -10,6 +10,7 @@ from hessianforge_ros import trainer as trainer_module
 from hessianforge_ros.mapper import Mapper
 from hessianforge_ros.raycast import first_per_cube
 from hessianforge_ros.row_adam import RowAdam
+from hessianforge_ros.sampling import FreshStrata
 from hessianforge_ros.trainer import spread
 
 TRAJECTORY = [np.array([x, -1.0, 1.5]) for x in np.linspace(-5.0, 6.0, 6)]
@@ -337,6 +338,23 @@ def test_first_per_cube_keeps_the_first_point_of_each_cube_in_input_order():
                     [5.04, 5.01, 5.0], [0.06, 0.0, 0.0]])
     assert first_per_cube(pts, 0.05).tolist() == [0, 1, 3, 5]
     assert first_per_cube(pts[:0], 0.05).size == 0
+
+
+def test_fresh_strata_draw_the_cubes_no_scan_drew_from_first_and_forget_far_ones():
+    rng = np.random.default_rng(0)
+    pool = (np.stack(np.meshgrid(np.arange(10), np.arange(10), [0], indexing="ij"), -1).reshape(-1, 3)
+            + 0.5) * 0.2  # one hit in each of 100 cubes of 0.2 m
+    strata = FreshStrata(0.2, forget=100.0)
+    drawn = [set(strata.pick(pool, 30, np.zeros(3), rng).tolist()) for _ in range(3)]
+    assert all(len(d) == 30 for d in drawn)
+    assert not (drawn[0] & drawn[1]) and not (drawn[2] & (drawn[0] | drawn[1]))  # fresh ones first
+    fourth = strata.pick(pool, 30, np.zeros(3), rng)
+    assert len(fourth) == 30 and set(range(100)) - set().union(*drawn) <= set(fourth.tolist())
+    assert len(strata.codes) == 100
+    far = pool + np.array([500.0, 0.0, 0.0])
+    for _ in range(FreshStrata.PRUNE_EVERY - 4):  # the sensor moved on: the first cubes are forgotten
+        strata.pick(far, 100, np.array([500.0, 0.0, 0.0]), rng)
+    assert len(strata.codes) == 100 and len(strata.pick(pool, 30, np.zeros(3), rng)) == 30
 
 
 def test_gradient_spikes_are_clipped_before_the_optimiser_step():
