@@ -76,7 +76,7 @@ class SamplingConfig:
     ray_stratum: float = _f(0.0, "rays are drawn from one hit per cube of this edge (m), so that they "
                             "spread over the surface seen rather than crowd near the sensor; 0: "
                             "drawn from all hits", min=0.0)
-    fresh_first: bool = _f(False, "with ray_stratum: rays go first to the cubes no scan drew from yet "
+    fresh_first: bool = _f(True, "with ray_stratum: rays go first to the cubes no scan drew from yet "
                            "(surface seen briefly gets samples), then at random to the others")
     surface_samples: int = _f(4, "samples per ray around the hit", min=0, max=64)
     free_samples: int = _f(2, "samples per ray between sensor and hit", min=0, max=64)

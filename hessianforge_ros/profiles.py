@@ -15,7 +15,9 @@ PROFILES: dict[str, dict[str, Any]] = {
     # 64.0 %, recall 33.9 -> 49.1 %), 4000 of them (F 72.7 %; far more samples than training
     # consumes at 10 Hz, 24k a scan against ~2.5k a step, which is what coverage needs); normals
     # cached per leaf-sized voxel, which those rays revisit scan after scan
-    # (normals 50 -> 30 ms a scan, F 72.4 %); a smaller box re-meshed, less often (a local mesh
+    # (normals 50 -> 30 ms a scan, F 72.4 %); with sampling.fresh_first (the default), the cubes
+    # no scan drew from go first (60 scans of the 64-beam street, bench_coverage: recall 48.3 ->
+    # 55.4 %, the TSDF's 53.1 %; precision 97.7 -> 97.0 %); a smaller box re-meshed, less often (a local mesh
     # of the default 25 m box took 8.8 s; beside training and ingestion, meshing slows both)
     "cpu": {"decoder.hidden_dim": 64, "decoder.latent_dim": 16, "trainer.batch_size": 2048,
             "loss.hessian_samples": 64, "sampling.rays_per_scan": 4000, "sampling.ray_stratum": 0.2,
