@@ -21,7 +21,7 @@ IN_ENV = source $(VENV)/bin/activate && export AMENT_PREFIX_PATH=$(CURDIR)/$(VEN
 DEMO_DIR := bags/demo_street
 DEMO_OUT := out/demo
 
-.PHONY: help venv build test test-all demo bench bench-online bench-quality bench-memory soak clean
+.PHONY: help venv build test test-all demo bench bench-online bench-quality bench-scenes bench-memory soak clean
 
 help:
 	@echo "make demo      simulate a street, bag it, replay it into the mapper node, save the mesh"
@@ -30,6 +30,7 @@ help:
 	@echo "make bench     the speed benchmarks (print tables, write JSON under out/bench)"
 	@echo "make bench-online   the node on a street replayed at 10 Hz against the same scans mapped offline"
 	@echo "make bench-quality  the reconstruction-quality table (ablation rows and baselines)"
+	@echo "make bench-scenes   the quality table on the street, a square and hills (QUALITY_PARAMS=params/demo.yaml: the node's settings)"
 	@echo "make bench-memory   memory per part and per km on a 4 km drive, through map and the node"
 	@echo "make soak           the node fed 30 minutes at 10 Hz (15 laps of a 500 m street)"
 
@@ -85,6 +86,14 @@ bench-online: build
 bench-quality: build $(BENCH_STAMP)
 	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 100 --columns 1024 \
 	  --params params/offline_cpu.yaml --jobs 2
+
+# Every row of the quality table on each simulated scene (street, square, hills), at the settings of
+# QUALITY_PARAMS (offline_cpu.yaml: ~27 min a scene on 2 cores; params/demo.yaml: the node's CPU settings).
+SCENES ?= street square hills
+QUALITY_PARAMS ?= params/offline_cpu.yaml
+bench-scenes: build $(BENCH_STAMP)
+	$(IN_ENV) for s in $(SCENES); do python bench/bench_quality.py --scene $$s --frames 100 --columns 1024 \
+	  --params $(QUALITY_PARAMS) --jobs 2 --out out/bench_scenes/$$(basename $(QUALITY_PARAMS) .yaml)/$$s || exit 1; done
 
 bench-memory: build
 	$(IN_ENV) python bench/bench_memory.py --km 4 --out out/bench_memory
