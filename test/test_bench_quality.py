@@ -1,4 +1,7 @@
-"""The quality benchmark's own parts: the ray-based TSDF baseline and the target verdicts."""
+"""The quality benchmark's own parts: the ray-based TSDF baseline, the target verdicts and the
+kinds of surface each scene is scored by."""
+import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -9,6 +12,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from quality.baselines import RayTSDF  # noqa: E402
 from quality.report import comparisons  # noqa: E402
 from quality.rows import ORDER  # noqa: E402
+from quality.scoring import surface_points  # noqa: E402
+
+from hessianforge_ros.simulation import SCENES  # noqa: E402
 
 
 def _rays(origin, hits, noise, seed=0):
@@ -74,3 +80,20 @@ def test_targets_need_the_rows_they_compare(missing):
     whats = [c["what"] for c in comparisons(rows)]
     assert not any("TSDF" in w for w in whats)
     assert any("best baseline" in w for w in whats) == (missing != "refine")
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_every_scene_is_scored_by_each_kind_of_its_surface(scene, tmp_path):
+    """Every scene the simulator makes (not only the street) names its kinds of surface, and each
+    kind gets points on that kind's own mesh."""
+    layout, _, parts_of = SCENES[scene]
+    cfg = layout(length=60.0, seed=3)
+    (tmp_path / "scene.json").write_text(json.dumps({"scene": scene, scene: dataclasses.asdict(cfg)}))
+    points, kinds, names = surface_points(tmp_path, spacing=0.5)
+    parts = parts_of(cfg)
+    assert len(names) == len(set(names)) == len(parts) + (scene == "street")  # the street's ground splits
+    assert set(np.unique(kinds)) == set(range(len(names)))
+    for name in set(names) & set(parts):  # points of a kind lie within its mesh's bounds
+        lo, hi = parts[name].bounds
+        on = points[kinds == names.index(name)]
+        assert ((on >= lo - 1e-4) & (on <= hi + 1e-4)).all(), name

@@ -8,7 +8,6 @@ import numbers
 import numpy as np
 
 from .rows import ABLATION, AIM_F_MARGIN, BASELINE_SETTINGS, ROWS
-from .scoring import SURFACES
 
 
 COLUMNS = [("accuracy_cm", "Acc. (cm)", 2), ("completeness_cm", "Comp. (cm)", 2),
@@ -47,7 +46,7 @@ def surface_table(rows: list[dict]) -> str:
     if not scored:
         return ""
     share = {k: v["gt_share"] for k, v in scored[0]["by_surface"].items()}
-    kinds = [k for k in SURFACES if k in share]
+    kinds = list(share)
     lines = ["| # | Method | " + " | ".join(f"{k} ({100 * share[k]:.1f} %)" for k in kinds) + " |",
              "|---|---|" + "---:|" * len(kinds)]
     for r in scored:

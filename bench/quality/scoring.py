@@ -1,5 +1,5 @@
 """Scoring the rows: the common region, the metrics of every mesh in worker processes, and the
-metrics per kind of surface of the street.
+metrics per kind of surface of the simulated scene.
 """
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
 
 
 def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,
-                 eval_samples: int, surfaces: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                 eval_samples: int, surfaces: tuple | None = None) -> dict:
     """Score a row's ``mesh`` inside the common ``region`` (run in a worker process).
 
     Args: gt the ground-truth mesh (for the flat-ground mask); gt_points (G,3) its samples inside
@@ -73,38 +73,41 @@ def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarr
     return result
 
 
-SURFACES = ["road", "sidewalks", "buildings", "cars", "trees", "poles"]
-
-
-def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """Points spread over each kind of the simulated street's surface, to give any point the kind
-    of its nearest one: ``(K, 3)`` float32 (about one per ``spacing``^2, m) and ``(K,)`` int8
-    indices into SURFACES. The ground splits at half the curb height: road below, sidewalks (with
-    the curbs' upper half) above."""
-    from hessianforge_ros.simulation.street import StreetConfig, street_parts
-    street = StreetConfig(**json.loads((sim_dir / "scene.json").read_text())["street"])
+def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Points spread over each kind of the simulated scene's surface (``simulation.SCENES``' parts),
+    to give any point the kind of its nearest one: ``(K, 3)`` float32 (about one per
+    ``spacing``^2, m), ``(K,)`` int8 indices into the kinds' names, and the names. The street's
+    ground splits at half the curb height: road below, sidewalks (with the curbs' upper half) above."""
+    from hessianforge_ros.simulation import SCENES
+    scene = json.loads((sim_dir / "scene.json").read_text())
+    name = scene.get("scene", "street")
+    layout, _, parts_of = SCENES[name]
+    cfg = layout(**scene[name])
+    parts = parts_of(cfg)
+    names = [k for k in parts if k != "ground"]
+    names = (["road", "sidewalks"] if name == "street" else ["ground"]) + names
     points, kinds = [], []
-    for name, part in street_parts(street).items():
+    for part_name, part in parts.items():
         p = metrics.sample_mesh(part, max(1, int(math.ceil(part.area / spacing**2))), seed=2)
-        if name == "ground":
-            k = np.where(p[:, 2] > street.curb_height / 2, SURFACES.index("sidewalks"), SURFACES.index("road"))
+        if part_name == "ground" and name == "street":
+            k = np.where(p[:, 2] > cfg.curb_height / 2, names.index("sidewalks"), names.index("road"))
         else:
-            k = np.full(len(p), SURFACES.index(name))
+            k = np.full(len(p), names.index(part_name))
         points.append(p.astype(np.float32))
         kinds.append(k.astype(np.int8))
-    return np.concatenate(points), np.concatenate(kinds)
+    return np.concatenate(points), np.concatenate(kinds), names
 
 
 def by_surface(pred_points: np.ndarray, gt_points: np.ndarray, d_pred: np.ndarray, d_gt: np.ndarray,
-               surfaces: tuple[np.ndarray, np.ndarray], ecfg) -> dict[str, dict]:
+               surfaces: tuple, ecfg) -> dict[str, dict]:
     """The metrics of each kind of surface: prediction points (P,3) and their distances (P,) count
     for the kind of surface nearest to them, GT points (G,3) and theirs (G,) for their own.
     gt_share is the kind's share of the GT points."""
-    points, kinds = surfaces
+    points, kinds, names = surfaces
     tree = cKDTree(points)
     k_pred, k_gt = (kinds[tree.query(p, k=1, workers=-1)[1]] for p in (pred_points, gt_points))
     out = {}
-    for i, name in enumerate(SURFACES):
+    for i, name in enumerate(names):
         on_pred, on_gt = k_pred == i, k_gt == i
         if on_pred.any() and on_gt.any():
             m = metrics.metrics_from_distances(d_pred[on_pred], d_gt[on_gt], ecfg)

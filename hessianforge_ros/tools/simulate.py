@@ -37,12 +37,9 @@ from hessianforge_ros.atomic import export_mesh, write_text
 from hessianforge_ros.config import parse_assignments
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
 from hessianforge_ros.simulation.lidar import LidarConfig, scan
-from hessianforge_ros.simulation.hills import HillsConfig, ground_height, ground_slope, make_hills
-from hessianforge_ros.simulation.square import SquareConfig, make_square
-from hessianforge_ros.simulation.street import StreetConfig, make_street
-
-SCENES = {"street": (StreetConfig, make_street), "square": (SquareConfig, make_square),
-          "hills": (HillsConfig, make_hills)}
+from hessianforge_ros.simulation import SCENES
+from hessianforge_ros.simulation.hills import HillsConfig, ground_height, ground_slope
+from hessianforge_ros.simulation.street import StreetConfig
 
 
 @dataclass
@@ -181,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     travel = args.speed * args.frames / lidar_cfg.rate
     if args.street and args.scene != "street":
         parser.error(f"--street settings apply to --scene street, not {args.scene}")
-    layout, make_scene = SCENES[args.scene]
+    layout, make_scene, _ = SCENES[args.scene]
     try:
         street_cfg = layout(length=2.0 * trajectory.start_x + travel, seed=args.seed,
                             **_street_settings(args.street))
