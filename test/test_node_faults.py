@@ -24,7 +24,7 @@ from test_node import (DISCOVERY_SETTLE, SMALL_SETTINGS, MapperRun, _scans, _sta
                        executable, prefix, ros_env)  # noqa: F401  (prefix: a fixture)
 
 FUZZED = 40
-ROOM = 64 * 1024  # bytes left free on the "full" disk: poses.txt fits, a mesh or a map does not
+ROOM = 64 * 1024  # at most this much left free on the "full" disk at shutdown: poses.txt fits, a mesh or a map does not
 
 
 @pytest.mark.ros
@@ -44,7 +44,7 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
     old = {name: f"the {name} of an earlier run\n".encode() for name in ("mesh.ply", "map.pt")}
     for name, content in old.items():
         (out_dir / name).write_bytes(content)
-    fill_disk(disk, ROOM)
+    fill_disk(disk, 0)  # nothing fits, however small the mesh of the first scans is
     settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 20}
     fuzzed = [to_rclpy(msg) for msg in sample(fuzzed_clouds(), FUZZED)]
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
@@ -109,6 +109,8 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
         publish(good(6))
         publish(good(7))
         run.spin_until(lambda: counts()[1] >= ingested + 2, 60.0, lambda: f"two more scans ({counts()})")
+        # the training thread through every scan (on a loaded machine it lags: its mesh is empty)
+        run.spin_until(lambda: counts()[6] == 0, 120.0, lambda: f"no scan in flight ({counts()})")
 
         # room again, and the output folder gone: it is made anew
         (disk / "filler").unlink()
@@ -120,8 +122,9 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
         saved_bytes = (out_dir / "mesh.ply").read_bytes()
 
         # shutdown on a full disk: the save is tried, poses.txt fits, exit 1; the signals sent
-        # while closing wait for the save
-        fill_disk(disk, ROOM)
+        # while closing wait for the save (the room is below the mesh already saved: a loaded
+        # machine trains less, and its mesh is smaller)
+        fill_disk(disk, min(ROOM, len(saved_bytes) // 2))
         run.proc.send_signal(signal.SIGINT)
         run.spin_until(lambda: "shutting down" in run.text(), 30.0, "the shutdown to start")
         for _ in range(3):
