@@ -2,7 +2,7 @@
 
     python bench/bench_quality.py --out out/bench [--scene street|square|hills] [--frames 100] [--seed 0] [--noise 0.02]
                                   [--beams 64] [--columns 2048] [--steps N] [--params FILE]
-                                  [--cpu-small] [--rows plain vcycle hessian refine tsdf poisson]
+                                  [--cpu-small] [--set KEY=VALUE ...] [--rows plain vcycle hessian refine tsdf poisson]
                                   [--reuse ROW ...] [--jobs N]
 
 One seeded scene (``--scene``: the street, a wide square, a hilly road; ``simulate --scene``) is
@@ -47,8 +47,8 @@ from hessianforge_ros.config import parse_assignments
 from hessianforge_ros.profiles import load_settings
 from quality.baselines import TSDF_NOTE
 from quality.report import comparisons, fmt, json_safe, markdown, surface_table, table
-from quality.rows import (CPU_SMALL, ORDER, ROWS, PeakRSS, load_row_mesh, make_rows, previous_rows,
-                          refine_row, run_settings, simulate)
+from quality.rows import (CPU_SMALL, ORDER, ROWS, PeakRSS, load_row_mesh, make_rows, overrides,
+                          previous_rows, refine_row, run_settings, simulate)
 from quality.scoring import evaluate_rows, region_samples, surface_points
 
 
@@ -68,6 +68,9 @@ def parse_args(argv=None):
     p.add_argument("--cpu-small", action="store_true",
                    help="narrow MLPs, few rays and small batches (quick checks on a CPU): "
                         + " ".join(CPU_SMALL))
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting over the params file, for every row that reads it (repeatable; "
+                        "e.g. octree.interpolation=smootherstep, trainer.seed=1)")
     p.add_argument("--rows", nargs="+", default=ORDER, metavar="ROW",
                    help=f"subset of rows, by name or number 1-6: {' '.join(ORDER)}")
     p.add_argument("--reuse", nargs="*", default=[], metavar="ROW",
@@ -109,7 +112,7 @@ def main(argv=None) -> int:
     simulated = simulate(sim_dir, args)
     sim_s = time.perf_counter() - t0
 
-    cfg, _ = load_settings(args.params, overrides=parse_assignments(CPU_SMALL if args.cpu_small else []))  # as map reads it
+    cfg, _ = load_settings(args.params, overrides=parse_assignments(overrides(args)))  # as map reads it
     gt = metrics.load_mesh(sim_dir / "gt_mesh.ply")
     print(f"TSDF row: {TSDF_NOTE}")
 

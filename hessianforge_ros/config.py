@@ -53,7 +53,10 @@ class OctreeConfig:
     leaf_size: float = _f(0.2, "edge of the finest feature node W (m)", min=0.0, min_exclusive=True)
     levels: int = _f(3, "feature levels L; level n has node size W*2^n", min=1, max=8)
     feature_dim: int = _f(8, "learnable feature size H per corner", min=1, max=256)
-    interpolation: str = _f("trilinear", "corner weights", choices=["trilinear", "smoothstep"])
+    interpolation: str = _f("trilinear", "corner weights along each axis: trilinear (C0 across node "
+                            "faces), smoothstep (3t^2 - 2t^3, C1), smootherstep (6t^5 - 15t^4 + 10t^3, C2: "
+                            "the Laplacian is continuous across faces)",
+                            choices=["trilinear", "smoothstep", "smootherstep"])
     feature_init_std: float = _f(1e-4, "std of the random initial corner features", min=0.0)
 
 
@@ -117,7 +120,8 @@ class LossConfig:
     fd_step: float = _f(0.05, "finite-difference step h of the hybrid biharmonic (m)", min=0.0,
                         min_exclusive=True)
     fd_within_cell: bool = _f(True, "only use samples whose stencil stays inside one leaf cell "
-                              "(across cell faces the trilinear field's Laplacian jumps)")
+                              "(across cell faces the Laplacian of a trilinear or smoothstep field jumps; "
+                              "a smootherstep field's does not)")
 
 
 @dataclass

@@ -191,20 +191,18 @@ class FeatureOctree(nn.Module):
         ``frac`` (N,3), and their first and second derivatives in metres (None above ``order``,
         and the second None where it is zero)."""
         t = frac[..., None]
-        lower, upper = 1.0 - t, t
-        if self.cfg.interpolation == "smoothstep":  # s(t) = 3t^2 - 2t^3: C1 across node faces
-            s = t * t * (3.0 - 2.0 * t)
-            value = torch.cat([1.0 - s, s], dim=-1)
-            slope = 6.0 * t * (1.0 - t) / size
-            d1 = torch.cat([-slope, slope], dim=-1) if order >= 1 else None
-            curve = (6.0 - 12.0 * t) / size ** 2
-            d2 = torch.cat([-curve, curve], dim=-1) if order >= 2 else None
-        else:  # trilinear: linear per axis, no second derivative
-            value = torch.cat([lower, upper], dim=-1)
-            d1 = (torch.tensor([-1.0, 1.0], dtype=frac.dtype, device=frac.device) / size).expand_as(value) \
+        if self.cfg.interpolation == "trilinear":  # linear per axis, no second derivative
+            d1 = (torch.tensor([-1.0, 1.0], dtype=frac.dtype, device=frac.device) / size).expand(*t.shape[:-1], 2) \
                 if order >= 1 else None
-            d2 = None
-        return value, d1, d2
+            return torch.cat([1.0 - t, t], dim=-1), d1, None
+        if self.cfg.interpolation == "smoothstep":  # s(t) = 3t^2 - 2t^3: C1 across node faces
+            s, slope, curve = t * t * (3.0 - 2.0 * t), 6.0 * t * (1.0 - t), 6.0 - 12.0 * t
+        else:  # smootherstep, s(t) = 6t^5 - 15t^4 + 10t^3: C2 across node faces (s'' = 0 there)
+            s = t * t * t * (t * (6.0 * t - 15.0) + 10.0)
+            slope, curve = 30.0 * (t * (1.0 - t)) ** 2, 60.0 * t * (1.0 - t) * (1.0 - 2.0 * t)
+        d1 = torch.cat([-slope, slope], dim=-1) / size if order >= 1 else None
+        d2 = torch.cat([-curve, curve], dim=-1) / size ** 2 if order >= 2 else None
+        return torch.cat([1.0 - s, s], dim=-1), d1, d2
 
     @staticmethod
     def _corners(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

@@ -65,6 +65,11 @@ CPU_SMALL = [
 ]
 
 
+def overrides(args) -> list[str]:
+    """The KEY=VALUE settings every row reads over the params file: ``--cpu-small``'s, then ``--set``."""
+    return (CPU_SMALL if args.cpu_small else []) + list(getattr(args, "set", []))
+
+
 class PeakRSS:
     """Peak resident memory of this process (MB) while the block runs, sampled every 20 ms."""
 
@@ -143,7 +148,7 @@ def run_learned(name: str, sim_dir: Path, row_dir: Path, args) -> tuple[int, dic
     the row's info (the mesh itself is read once, by the evaluation)."""
     from hessianforge_ros.tools import map as map_tool
     sets, refine = LEARNED[name]
-    sets = (CPU_SMALL if args.cpu_small else []) + sets + ["refine.enabled=" + ("true" if refine else "false")]
+    sets = overrides(args) + sets + ["refine.enabled=" + ("true" if refine else "false")]
     argv = [str(sim_dir), "--poses", "gt", "--out", str(row_dir), "--params", str(args.params)]
     if args.steps is not None:
         argv += ["--steps", str(args.steps)]
@@ -301,5 +306,6 @@ def run_settings(args, cfg) -> dict:
     code refuses ``--reuse`` of a learned row (as JSON values, which is how the previous run's are
     read back)."""
     return {"steps_per_scan": args.steps, "params": str(args.params), "cpu_small": args.cpu_small,
+            "sets": list(getattr(args, "set", [])),
             "mesher_resolution_m": cfg.mesher.resolution,
             "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
