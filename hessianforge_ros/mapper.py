@@ -64,6 +64,11 @@ def _arrays(state):
     return state
 
 
+class EmptyMesh(ValueError):
+    """A mesh save found no surface in the field (too early: no zero crossing yet); nothing was
+    written, so an earlier file at the path is kept."""
+
+
 class Mapper:
     def __init__(self, cfg: MapperConfig, use_odometry: bool = True, field: NeuralSDF | None = None,
                  front=None):
@@ -284,8 +289,12 @@ class Mapper:
     # ------------------------------------------------------------------ files
     def save_mesh(self, path: str | Path, refine: bool = True, live: bool = False,
                   progress=None) -> trimesh.Trimesh:
-        """``full_mesh`` written atomically to ``path``; returns it."""
+        """``full_mesh`` written atomically to ``path``; returns it. Raises EmptyMesh, writing
+        nothing, when the field has no surface yet (an empty file would replace an earlier mesh)."""
         mesh = self.full_mesh(refine, live, progress)
+        if len(mesh.faces) == 0:
+            raise EmptyMesh(f"the field has no surface yet ({len(self.poses)} scans mapped, "
+                            f"{self.trainer.stats.steps} steps trained): {path} not written")
         atomic.export_mesh(mesh, path)
         return mesh
 

@@ -23,7 +23,8 @@ Services (std_srvs/Trigger): ``~/save_mesh`` writes ``node.output_dir``/mesh.ply
 resolution, refined, written atomically) and answers with its path; ``~/save_map`` writes the
 checkpoint map.pt and poses.txt there (continue later with ``node.map_file``). Files are in the
 map's own frame, the sensor's at the first scan (``frames``). Both answer
-``success=false`` with the reason when nothing is mapped yet or writing fails.
+``success=false`` with the reason when nothing is mapped yet, the field has no surface yet
+(``~/save_mesh``: an earlier mesh.ply is kept) or writing fails.
 
 Every scan is ingested. The scan callback only decodes the cloud and hands it to the front-end
 process; it never waits. A results thread publishes each pose as soon as the front end has it and

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from .mapper import EmptyMesh
 from .runtime import available_cores
 from .workers import Throttle
 
@@ -58,7 +59,7 @@ class MapFiles:
         try:
             response.message = action()
             response.success = True
-        except NothingMapped as exc:
+        except (NothingMapped, EmptyMesh) as exc:  # too early: an answer, not a fault
             response.success, response.message = False, str(exc)
         except Exception as exc:
             response.success = False
@@ -167,6 +168,8 @@ class MapFiles:
         for save in saves:  # each file on its own: one failing keeps the other
             try:
                 save()
+            except EmptyMesh as exc:  # too few scans for a surface: nothing to keep, no failure
+                self.get_logger().warning(f"final save: {exc}")
             except Exception as exc:
                 failed += 1
                 self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")

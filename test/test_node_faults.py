@@ -93,6 +93,9 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
             assert not [p for p in out_dir.iterdir() if ".partial" in p.name], list(out_dir.iterdir())
 
         # a full disk: refused with the reason, the old files whole, nothing half-written left
+        # (once the training thread went through the scans: before, the field may have no
+        # surface yet, and a mesh save is refused for that instead)
+        run.spin_until(lambda: counts()[6] == 0, 120.0, lambda: f"no scan in flight ({counts()})")
         for answer in both_at_once():
             assert not answer.success and "No space left on device" in answer.message, answer.message
         unchanged()

@@ -464,6 +464,19 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
 
 
 
+def test_a_mesh_save_with_no_surface_yet_is_refused_and_keeps_the_earlier_file(tmp_path):
+    from hessianforge_ros.mapper import EmptyMesh
+    from hessianforge_ros.tools import mesh as mesh_tool
+    path = tmp_path / "mesh.ply"
+    path.write_bytes(b"an earlier run's mesh")
+    mapper = engine()  # no scan yet: no leaf, no surface
+    with pytest.raises(EmptyMesh, match="no surface yet .*mesh.ply not written"):
+        mapper.save_mesh(path)
+    mapper.save_checkpoint(tmp_path / "map.pt")
+    assert mesh_tool.main([str(tmp_path / "map.pt"), "--out", str(path)]) == 1
+    assert path.read_bytes() == b"an earlier run's mesh"
+
+
 def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp_path):
     """``map BAG --poses odometry``: KISS-ICP poses the scans, anchored at the first scan to the
     bag's ground truth, so mesh and poses land in the dataset's frame. The scans start at full

@@ -32,7 +32,7 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from ..mapper import Mapper
+    from ..mapper import EmptyMesh, Mapper
 
     try:
         mapper = Mapper.from_checkpoint(args.map, use_odometry=False)
@@ -50,6 +50,9 @@ def main(argv=None) -> int:
         mesh = mapper.save_mesh(args.out, refine=not args.no_refine, live=True, progress=progress)
     except OSError as exc:
         print(f"mesh: {args.out}: {exc}", file=sys.stderr)
+        return 1
+    except EmptyMesh as exc:
+        print(f"mesh: {exc}", file=sys.stderr)
         return 1
     finally:
         bar.close()
