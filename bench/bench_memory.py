@@ -46,7 +46,8 @@ from hessianforge_ros.config import load_config  # noqa: E402
 from hessianforge_ros.profiles import PROFILES  # noqa: E402
 from hessianforge_ros.datasets.scans import Scan  # noqa: E402
 from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
-from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
+from hessianforge_ros.simulation import make_scene  # noqa: E402
+from hessianforge_ros.simulation.street import StreetConfig  # noqa: E402
 from hessianforge_ros.tools.simulate import Trajectory  # noqa: E402
 
 LIDAR = LidarConfig(beams=32, columns=1024, max_range=60.0)
@@ -80,7 +81,7 @@ def drive(km: float, seed: int):
     trajectory = OutAndBack(start_x=20.0, one_way=one_way, duration=one_way * 2.0 / (13.0 * 2 / np.pi))
     street = StreetConfig(length=one_way + 60.0, seed=seed, pole_spacing=(4.0, 8.0),
                           tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0), building_length=(4.0, 8.0))
-    intersector = RayMeshIntersector(make_street(street))
+    intersector = RayMeshIntersector(make_scene("street", street))
     count = int(trajectory.duration * LIDAR.rate)
 
     def sweep(k: int) -> Scan:

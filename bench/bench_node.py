@@ -36,7 +36,8 @@ from hessianforge_ros.profiles import PROFILES  # noqa: E402
 from hessianforge_ros.config import (ConfigError, MapperConfig, config_from_flat,  # noqa: E402
                                      load_config, to_flat)
 from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
-from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
+from hessianforge_ros.simulation import make_scene  # noqa: E402
+from hessianforge_ros.simulation.street import StreetConfig  # noqa: E402
 from hessianforge_ros.front_end import FrontEnd  # noqa: E402
 from hessianforge_ros.mapper import Mapper  # noqa: E402
 from hessianforge_ros.tiles import MeshTiles  # noqa: E402
@@ -62,7 +63,7 @@ def simulate(count: int, seed: int):
     street = StreetConfig(length=2 * TRAJECTORY.start_x + travel, seed=seed,
                           pole_spacing=(4.0, 8.0), tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0),
                           building_length=(4.0, 8.0))
-    intersector = RayMeshIntersector(make_street(street))
+    intersector = RayMeshIntersector(make_scene("street", street))
     rng = np.random.default_rng(seed)
     sweeps = []
     for k in range(count):

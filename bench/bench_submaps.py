@@ -31,7 +31,8 @@ from bench_memory import drive, rss_mb  # noqa: E402
 from hessianforge_ros import atomic, metrics  # noqa: E402
 from hessianforge_ros.config import config_from_flat  # noqa: E402
 from hessianforge_ros.profiles import PROFILES  # noqa: E402
-from hessianforge_ros.simulation.street import StreetConfig, make_street  # noqa: E402
+from hessianforge_ros.simulation import make_scene  # noqa: E402
+from hessianforge_ros.simulation.street import StreetConfig  # noqa: E402
 
 ROWS = {"swapped": {"submaps.keep_radius": 1.0}, "in memory": {"submaps.keep_radius": 0.0}}
 
@@ -77,8 +78,9 @@ def main(argv=None) -> int:
         print(f"{name}: mapping ...", flush=True)
         subprocess.run([sys.executable, __file__, "--one", name, "--km", str(args.km), "--steps",
                         str(args.steps), "--seed", str(args.seed), "--out", str(args.out)], check=True)
-    street = make_street(StreetConfig(length=500.0 * args.km + 60.0, seed=args.seed, pole_spacing=(4.0, 8.0),
-                                      tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0), building_length=(4.0, 8.0)))
+    street = make_scene("street", StreetConfig(length=500.0 * args.km + 60.0, seed=args.seed,
+                                               pole_spacing=(4.0, 8.0), tree_spacing=(4.0, 8.0),
+                                               car_gap=(0.5, 3.0), building_length=(4.0, 8.0)))
     gt = metrics.observed_part(street, np.load(args.out / "hits.npy"), samples=4_000_000)
     ecfg = metrics.EvalConfig(threshold=0.1, samples=4_000_000)
     rows = {}

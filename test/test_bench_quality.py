@@ -86,7 +86,7 @@ def test_targets_need_the_rows_they_compare(missing):
 def test_every_scene_is_scored_by_each_kind_of_its_surface(scene, tmp_path):
     """Every scene the simulator makes (not only the street) names its kinds of surface, and each
     kind gets points within the bounds of that kind's own mesh."""
-    layout, _, parts_of = SCENES[scene]
+    layout, parts_of = SCENES[scene]
     cfg = layout(length=60.0, seed=3)
     (tmp_path / "scene.json").write_text(json.dumps({"scene": scene, scene: dataclasses.asdict(cfg)}))
     points, kinds, names = surface_points(tmp_path, spacing=0.5)

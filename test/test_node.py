@@ -156,7 +156,8 @@ def _street():
     the road (walls and ground alone leave the motion along the street unobservable).
     """
     from hessianforge_ros.simulation.lidar import LidarConfig
-    from hessianforge_ros.simulation.street import StreetConfig, make_street
+    from hessianforge_ros.simulation import make_scene
+    from hessianforge_ros.simulation.street import StreetConfig
     from hessianforge_ros.tools.simulate import Trajectory
 
     trajectory = Trajectory(start_x=10.0, speed=4.0, ramp=0.0)
@@ -164,7 +165,7 @@ def _street():
     travel = trajectory.speed * SCANS / lidar.rate
     street = StreetConfig(length=2 * trajectory.start_x + travel, seed=1, pole_spacing=(4.0, 8.0),
                           tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0), building_length=(4.0, 8.0))
-    return make_street(street), trajectory, lidar
+    return make_scene("street", street), trajectory, lidar
 
 
 def _scans(mesh, trajectory, lidar):

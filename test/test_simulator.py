@@ -9,7 +9,8 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 from hessianforge_ros.datasets.kitti import KittiSequence
 from hessianforge_ros.simulation.lidar import LidarConfig, beam_directions, scan
 from hessianforge_ros.trajectory import sweep_poses
-from hessianforge_ros.simulation.street import StreetConfig, make_street, street_parts
+from hessianforge_ros.simulation import make_scene
+from hessianforge_ros.simulation.street import StreetConfig, street_parts
 from hessianforge_ros.tools import simulate
 
 SMALL = LidarConfig(beams=16, columns=256)
@@ -52,7 +53,7 @@ def test_street_has_every_kind_in_place(street):
     assert np.all(np.abs(poles.vertices[:, 1]) > curb) and poles.bounds[1, 2] > 5.0
     ys = np.concatenate([m.vertices[:, 1] for m in street.values()])
     assert ys.min() < -curb and ys.max() > curb  # both sides
-    mesh = make_street(cfg)
+    mesh = make_scene("street", cfg)
     assert len(mesh.faces) == sum(len(m.faces) for m in street.values()) < 200_000
     assert mesh.is_winding_consistent
     assert abs(mesh.bounds[0, 2]) < 1e-9 and np.isclose(mesh.bounds[1, 0], 60.0, atol=5.0)
@@ -71,8 +72,8 @@ def test_visible_faces_face_the_street(street):
 
 
 def test_street_is_seeded():
-    a, b = make_street(StreetConfig(length=50.0, seed=7)), make_street(StreetConfig(length=50.0, seed=7))
-    c = make_street(StreetConfig(length=50.0, seed=8))
+    a, b = (make_scene("street", StreetConfig(length=50.0, seed=7)) for _ in range(2))
+    c = make_scene("street", StreetConfig(length=50.0, seed=8))
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
     assert a.vertices.shape != c.vertices.shape or not np.allclose(a.vertices, c.vertices)
     with pytest.raises(ValueError, match="building_height"):

@@ -81,7 +81,7 @@ def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.
     from hessianforge_ros.simulation import SCENES
     scene = json.loads((sim_dir / "scene.json").read_text())
     name = scene.get("scene", "street")
-    layout, _, parts_of = SCENES[name]
+    layout, parts_of = SCENES[name]
     cfg = layout(**scene[name])
     parts = parts_of(cfg)
     names = [k for k in parts if k != "ground"]

@@ -4,11 +4,19 @@ exact SDF for the engine's tests and benchmarks (``analytic``). The dataset read
 ``datasets``."""
 from __future__ import annotations
 
-from .hills import HillsConfig, hills_parts, make_hills
-from .square import SquareConfig, make_square, square_parts
-from .street import StreetConfig, make_street, street_parts
+import trimesh
 
-# name -> (layout config, the whole scene as one mesh, the scene by kind of surface)
-SCENES = {"street": (StreetConfig, make_street, street_parts),
-          "square": (SquareConfig, make_square, square_parts),
-          "hills": (HillsConfig, make_hills, hills_parts)}
+from .hills import HillsConfig, hills_parts
+from .square import SquareConfig, square_parts
+from .street import StreetConfig, street_parts
+
+# name -> (layout config, the scene by kind of surface: {kind: mesh})
+SCENES = {"street": (StreetConfig, street_parts),
+          "square": (SquareConfig, square_parts),
+          "hills": (HillsConfig, hills_parts)}
+
+
+def make_scene(name: str, cfg) -> trimesh.Trimesh:
+    """The whole scene ``name`` (a key of SCENES) laid out by ``cfg`` as one triangle mesh (world
+    frame, metres, z up)."""
+    return trimesh.util.concatenate(list(SCENES[name][1](cfg).values()))

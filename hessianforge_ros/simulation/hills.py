@@ -148,7 +148,3 @@ def hills_parts(cfg: HillsConfig) -> dict[str, trimesh.Trimesh]:
             parts[name] = trimesh.util.concatenate(meshes)
     return parts
 
-
-def make_hills(cfg: HillsConfig) -> trimesh.Trimesh:
-    """The whole road as one triangle mesh (world frame, metres, z up)."""
-    return trimesh.util.concatenate(list(hills_parts(cfg).values()))

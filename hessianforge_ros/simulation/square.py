@@ -119,7 +119,3 @@ def square_parts(cfg: SquareConfig) -> dict[str, trimesh.Trimesh]:
             "cars": trimesh.util.concatenate(_cars(cfg, rng)),
             "furniture": trimesh.util.concatenate(_street_furniture(cfg, rng))}
 
-
-def make_square(cfg: SquareConfig) -> trimesh.Trimesh:
-    """The whole square as one triangle mesh (world frame, metres, z up, ground at z = 0)."""
-    return trimesh.util.concatenate(list(square_parts(cfg).values()))

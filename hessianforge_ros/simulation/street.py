@@ -175,7 +175,3 @@ def street_parts(cfg: StreetConfig) -> dict[str, trimesh.Trimesh]:
     parts.update({kind: trimesh.util.concatenate(meshes) for kind, meshes in kinds.items() if meshes})
     return parts
 
-
-def make_street(cfg: StreetConfig) -> trimesh.Trimesh:
-    """The whole street as one triangle mesh (world frame, metres, z up, ground at z = 0)."""
-    return trimesh.util.concatenate(list(street_parts(cfg).values()))

@@ -37,7 +37,7 @@ from hessianforge_ros.atomic import export_mesh, write_text
 from hessianforge_ros.config import parse_assignments
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
 from hessianforge_ros.simulation.lidar import LidarConfig, scan
-from hessianforge_ros.simulation import SCENES
+from hessianforge_ros.simulation import SCENES, make_scene
 from hessianforge_ros.simulation.hills import HillsConfig, ground_height, ground_slope
 from hessianforge_ros.simulation.street import StreetConfig
 
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     travel = args.speed * args.frames / lidar_cfg.rate
     if args.street and args.scene != "street":
         parser.error(f"--street settings apply to --scene street, not {args.scene}")
-    layout, make_scene, _ = SCENES[args.scene]
+    layout, _ = SCENES[args.scene]
     try:
         street_cfg = layout(length=2.0 * trajectory.start_x + travel, seed=args.seed,
                             **_street_settings(args.street))
@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out_dir: Path = args.out
     out_dir.mkdir(parents=True, exist_ok=True)
-    mesh = make_scene(street_cfg)
+    mesh = make_scene(args.scene, street_cfg)
     rng = np.random.default_rng([args.seed, 1])
     frames = _frames(mesh, trajectory, lidar_cfg, args.frames, args.distortion, rng)
     write_kitti_sequence(out_dir, tqdm(frames, total=args.frames, desc="simulate", unit="scan"))
