@@ -97,3 +97,29 @@ def test_every_scene_is_scored_by_each_kind_of_its_surface(scene, tmp_path):
         lo, hi = parts[name].bounds
         on = points[kinds == names.index(name)]
         assert ((on >= lo - 1e-4) & (on <= hi + 1e-4)).all(), name
+
+
+def _seed_rows(vcycle, hessian):
+    return {seed: {"vcycle": {"chamfer_l1_m": v, "accuracy_cm": 1.0, "completeness_cm": 2.0, "f_score": 90.0,
+                              "smoothness": 0.5},
+                   "hessian": {"chamfer_l1_m": h, "accuracy_cm": 1.0, "completeness_cm": 2.0, "f_score": 90.0,
+                               "smoothness": 0.4}}
+            for seed, (v, h) in enumerate(zip(vcycle, hessian))}
+
+
+def test_the_hessian_gain_counts_only_beyond_the_seed_spread():
+    from bench_prior import summarise
+    summary = summarise({
+        # lower on every seed by 0.0010, the V-cycle row's seeds 0.0002 apart: a gain
+        "clear": _seed_rows([0.0300, 0.0302, 0.0304], [0.0290, 0.0292, 0.0294]),
+        # lower on every seed, but by less than the seeds differ
+        "small": _seed_rows([0.0300, 0.0310, 0.0320], [0.0299, 0.0309, 0.0319]),
+        # a large mean gain carried by one seed while another gets worse
+        "mixed": _seed_rows([0.0300, 0.0300, 0.0300], [0.0250, 0.0301, 0.0299]),
+        # one seed proves nothing
+        "one": _seed_rows([0.0300], [0.0200]),
+    })
+    assert {name: entry["beyond_spread"] for name, entry in summary.items()} == \
+        {"clear": True, "small": False, "mixed": False, "one": False}
+    assert summary["clear"]["mean_gain"] == pytest.approx(0.0010)
+    assert summary["clear"]["chamfer_differences"] == pytest.approx([-0.0010] * 3)
