@@ -52,7 +52,7 @@ def parse_args(argv=None):
     p.add_argument("--scene", choices=["street", "square", "hills"], default="street")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="trainer.seed values")
     p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
-    p.add_argument("--params", type=Path, default=REPO / "params" / "demo.yaml")
+    p.add_argument("--params", type=Path, default=Path("params/demo.yaml"), help="params YAML")
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--columns", type=int, default=1024)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

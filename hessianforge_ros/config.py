@@ -55,7 +55,8 @@ class OctreeConfig:
     feature_dim: int = _f(8, "learnable feature size H per corner", min=1, max=256)
     interpolation: str = _f("trilinear", "corner weights along each axis: trilinear (C0 across node "
                             "faces), smoothstep (3t^2 - 2t^3, C1), smootherstep (6t^5 - 15t^4 + 10t^3, C2: "
-                            "the Laplacian is continuous across faces)",
+                            "the Laplacian is continuous across faces); the eased two have no slope across "
+                            "faces and measured worse (docs/smoothness_prior.md)",
                             choices=["trilinear", "smoothstep", "smootherstep"])
     feature_init_std: float = _f(1e-4, "std of the random initial corner features", min=0.0)
 
