@@ -192,9 +192,10 @@ class FeatureOctree(nn.Module):
         and the second None where it is zero)."""
         t = frac[..., None]
         if self.cfg.interpolation == "trilinear":  # linear per axis, no second derivative
-            d1 = (torch.tensor([-1.0, 1.0], dtype=frac.dtype, device=frac.device) / size).expand(*t.shape[:-1], 2) \
+            value = torch.cat([1.0 - t, t], dim=-1)
+            d1 = (torch.tensor([-1.0, 1.0], dtype=frac.dtype, device=frac.device) / size).expand_as(value) \
                 if order >= 1 else None
-            return torch.cat([1.0 - t, t], dim=-1), d1, None
+            return value, d1, None
         if self.cfg.interpolation == "smoothstep":  # s(t) = 3t^2 - 2t^3: C1 across node faces
             s, slope, curve = t * t * (3.0 - 2.0 * t), 6.0 * t * (1.0 - t), 6.0 - 12.0 * t
         else:  # smootherstep, s(t) = 6t^5 - 15t^4 + 10t^3: C2 across node faces (s'' = 0 there)
