@@ -25,7 +25,6 @@ OUT/prior.png (Chamfer-L1 of both rows per variant, one dot per seed).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import sys
@@ -66,12 +65,17 @@ def run_dir(out: Path, variant: str, seed: int) -> Path:
     return out / variant / f"s{seed}"
 
 
+def run_sets(args, variant: str, seed: int) -> list[str]:
+    """The KEY=VALUE settings of one variant and seed (over the params file)."""
+    return VARIANTS[variant] + args.set + [f"trainer.seed={seed}"]
+
+
 def quality_argv(args, variant: str, seed: int) -> list[str]:
     """``bench_quality``'s command line for one variant and seed."""
     argv = ["--scene", args.scene, "--frames", str(args.frames), "--columns", str(args.columns),
             "--params", str(args.params), "--jobs", str(args.jobs), "--rows", *ROWS,
             "--out", str(run_dir(args.out, variant, seed))]
-    for item in VARIANTS[variant] + args.set + [f"trainer.seed={seed}"]:
+    for item in run_sets(args, variant, seed):
         argv += ["--set", item]
     return argv
 
@@ -81,12 +85,11 @@ def read_rows(path: Path, args, variant: str, seed: int) -> dict[str, dict]:
     that run resolved other settings than this variant and seed do."""
     from hessianforge_ros.config import parse_assignments
     from hessianforge_ros.profiles import load_settings
+    from quality.rows import resolved
     result = json.loads(path.read_text())
-    cfg, _ = load_settings(args.params, overrides=parse_assignments(VARIANTS[variant] + args.set
-                                                                    + [f"trainer.seed={seed}"]))
+    cfg, _ = load_settings(args.params, overrides=parse_assignments(run_sets(args, variant, seed)))
     settings = result["settings"]
-    wanted = {"frames": args.frames, "columns": args.columns,
-              "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
+    wanted = {"frames": args.frames, "columns": args.columns, "config": resolved(cfg)}
     differ = [k for k, v in wanted.items() if settings.get(k) != v]
     if differ:
         raise SystemExit(f"{path}: made with other settings ({', '.join(differ)}); remove its folder "

@@ -113,7 +113,7 @@ def markdown(args, resolution: float, region, ecfg, text: str, notes: list[str],
              f"Street seed {args.seed}, {args.frames} scans ({args.beams} beams x {args.columns} columns), "
              f"{100 * args.noise:.0f} cm range noise, ground-truth poses, params `{args.params}`"
              + (", `--cpu-small`" if args.cpu_small else "")
-             + "".join(f", `--set {item}`" for item in getattr(args, "set", []))
+             + "".join(f", `--set {item}`" for item in args.set)
              + (f", {args.steps} steps per scan" if args.steps is not None else "") + ".",
              "", "Metrics against the ground-truth mesh inside the region every prediction covers "
              f"({len(region.codes)} voxels of {region.voxel} m); F-score threshold {ecfg.threshold} m. "

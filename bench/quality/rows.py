@@ -67,7 +67,7 @@ CPU_SMALL = [
 
 def overrides(args) -> list[str]:
     """The KEY=VALUE settings every row reads over the params file: ``--cpu-small``'s, then ``--set``."""
-    return (CPU_SMALL if args.cpu_small else []) + list(getattr(args, "set", []))
+    return (CPU_SMALL if args.cpu_small else []) + list(args.set)
 
 
 class PeakRSS:
@@ -306,6 +306,11 @@ def run_settings(args, cfg) -> dict:
     code refuses ``--reuse`` of a learned row (as JSON values, which is how the previous run's are
     read back)."""
     return {"steps_per_scan": args.steps, "params": str(args.params), "cpu_small": args.cpu_small,
-            "sets": list(getattr(args, "set", [])),
+            "sets": list(args.set),
             "mesher_resolution_m": cfg.mesher.resolution,
-            "config": json.loads(json.dumps(dataclasses.asdict(cfg)))}
+            "config": resolved(cfg)}
+
+
+def resolved(cfg) -> dict:
+    """Every setting of ``cfg`` as the JSON values a run's quality.json holds them in."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
