@@ -14,14 +14,17 @@ when all of this passes):
 
 1. ``no hit within 10 cm``: the scans' hits pass it by farther than the threshold (observed only
    coarsely: far, grazing, or in the gaps between rings);
-2. ``leaf not allocated``: a corner of the cell lies outside the octree's leaves;
-3. ``leaf not fitted``: a corner's leaf counted fewer than ``mesher.min_leaf_samples`` training
-   samples (no ray was drawn near it);
+2. ``leaf not allocated``: the cell overlaps a leaf the octree did not allocate;
+3. ``leaf not fitted``: a leaf the cell overlaps counted fewer than ``mesher.min_leaf_samples``
+   training samples (no ray was drawn near it);
 4. ``free side not seen``: no corner lies in a leaf seen free (``mesher.free_side_depth``);
 5. ``no zero crossing``: the field has one sign at all 8 corners (it is wrong there);
 6. ``no free corner``: no corner in a seen-free leaf has u > 0;
 7. ``dropped later``: the cell passes, its triangles went later (small components, or the
    surface lies in the next cell).
+
+The missed points of cause 1 are also put down to the first of rules 2-7 they fail, as if they had
+a hit: whether the map never reached them (not allocated, not fitted) or the field there is wrong.
 
 Also per range (from the sensor that saw the nearest hit) and incidence (angle between that ray and
 the ground truth's normal): the observed points, the share missed, and their causes. With the TSDF
@@ -53,7 +56,7 @@ from hessianforge_ros.config import parse_assignments  # noqa: E402
 from hessianforge_ros.profiles import load_settings  # noqa: E402
 from hessianforge_ros.datasets.kitti import KittiSequence  # noqa: E402
 from hessianforge_ros.datasets.scans import open_scans  # noqa: E402
-from hessianforge_ros.mesher import _CORNERS  # noqa: E402
+from hessianforge_ros.mesher import _CORNERS, cell_state, query_closed  # noqa: E402
 from hessianforge_ros.pipeline import map_sequence  # noqa: E402
 
 THRESHOLD = 0.1  # m, the F-score's
@@ -112,15 +115,14 @@ def causes_of(mapper, points: np.ndarray, hit_distance: np.ndarray) -> np.ndarra
     cfg = mapper.cfg.mesher
     field = mapper.trainer.field
     res = float(cfg.resolution)
-    cell = np.floor(points / res)
-    corners = np.concatenate([(cell + np.array(c)) * res for c in _CORNERS]).astype(np.float32)
-    grid = torch.from_numpy(corners)
-    inside, support, seen = (t.numpy().reshape(8, -1) for t in field.octree.leaf_state(grid))
-    sdf = field.query(grid)[0].numpy().reshape(8, -1)
-    fitted = inside & (support >= cfg.min_leaf_samples)
+    low = np.floor(points / res) * res
+    inside, fitted = cell_state(field, low, res, cfg.min_leaf_samples)
+    grid = torch.from_numpy(np.concatenate([low + np.array(c) * res for c in _CORNERS]).astype(np.float32))
+    seen = field.octree.seen_free(grid).numpy().reshape(8, -1)
+    sdf = query_closed(field, grid, 1e-3 * res, cfg.chunk_points).reshape(8, -1)
     seen = seen if cfg.free_side_depth > 0 else np.ones_like(seen)
     finite = np.where(np.isfinite(sdf), sdf, 1.0)
-    tests = [hit_distance > THRESHOLD, ~inside.all(axis=0), ~fitted.all(axis=0), ~seen.any(axis=0),
+    tests = [hit_distance > THRESHOLD, ~inside, ~fitted, ~seen.any(axis=0),
              (finite > 0).all(axis=0) | (finite < 0).all(axis=0), ~(seen & (finite > 0)).any(axis=0)]
     cause = np.full(len(points), len(CAUSES) - 1)
     for k in reversed(range(len(tests))):  # the first test that holds wins
@@ -205,11 +207,17 @@ def main(argv=None) -> int:
     incidence = np.degrees(np.arccos(np.clip(cosine, 0.0, 1.0)))
     missed = distance_to(result.mesh, points) > THRESHOLD
     cause = causes_of(result.mapper, points[missed], hit_d[missed])
+    # the points with no hit near them may fail a mesher rule too: which one says whether the field
+    # could fill them (their leaves exist and were fitted) or the map never reached them
+    unhit = cause == 0
+    rule = causes_of(result.mapper, points[missed][unhit], np.zeros(int(unhit.sum())))
     summary = {"settings": str(args.params), "profile": profile, "overrides": args.set, "frames": total,
                "map_s": map_s,
                "observed_points": int(len(points)), "recall_pct": 100.0 * float(1.0 - missed.mean()),
                "precision_pct": precision_of(result.mesh, points, hits),
                "missed_by_cause_pct": {name: 100.0 * float((cause == k).mean()) for k, name in enumerate(CAUSES)},
+               "unhit_by_rule_pct": {name: 100.0 * float((rule == k).mean()) if rule.size else 0.0
+                                     for k, name in enumerate(CAUSES) if k > 0},
                "by_range": binned(ranges, RANGES, missed, _spread(cause, missed), "range m"),
                "by_incidence": binned(incidence, INCIDENCES, missed, _spread(cause, missed), "incidence deg")}
     if not args.no_tsdf:
@@ -227,6 +235,9 @@ def main(argv=None) -> int:
              + f"; mapping took {map_s:.0f} s.", "",
              "| cause of the missed points | share % |", "|---|---:|"]
     lines += [f"| {name} | {share:.1f} |" for name, share in summary["missed_by_cause_pct"].items()]
+    lines += ["", f"The missed points with {CAUSES[0]}, by the mesher rule they fail:", "",
+              "| rule | share % |", "|---|---:|"]
+    lines += [f"| {name} | {share:.1f} |" for name, share in summary["unhit_by_rule_pct"].items()]
     lines += [""] + table(summary["by_range"], "range m") + [""] + table(summary["by_incidence"], "incidence deg")
     text = "\n".join(lines) + "\n"
     print(text)

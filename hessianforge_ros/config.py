@@ -163,7 +163,7 @@ class MesherConfig:
     block_cells: int = _f(32, "cells per edge of a meshing block", min=2, max=512)
     chunk_points: int = _f(262144, "SDF points per query chunk (bounds memory)", min=1)
     min_component_faces: int = _f(50, "connected components with fewer faces are dropped", min=0)
-    min_leaf_samples: int = _f(1, "a cell is meshed only when its 8 corners lie in leaves with at "
+    min_leaf_samples: int = _f(1, "a cell is meshed only when every leaf it overlaps counted at "
                                   "least this many training samples (0: any allocated leaf)", min=0)
     free_side_depth: float = _f(1.0, "a cell's triangles are kept only when one of its corners on the free "
                                 "side (u > 0) lies in a leaf that the last this-many metres (m) of some "

@@ -3,9 +3,11 @@
 Space is cut into cubic blocks of ``block_cells`` grid cells (edge ``block_cells * resolution`` m) on a
 global grid anchored at the origin, so neighbouring blocks share their boundary samples exactly. Only
 blocks overlapping allocated leaf nodes are meshed, and inside a block only *observed* cells keep their
-triangles: all 8 corners in allocated leaves that training samples fell in (``min_leaf_samples``;
-leaves exist wherever a scan measured surface, but the field is only fitted where samples were
-drawn). No surface is invented in unknown or unfitted space, nor behind observed surfaces: a cell
+triangles: every leaf the cell overlaps is allocated and training samples fell in it
+(``min_leaf_samples``; leaves exist wherever a scan measured surface, but the field is only fitted
+where samples were drawn). Such a leaf is meshed up to its faces: a cell's corners on a face of
+the mapped region take the field's value from the allocated side (the field is continuous across
+faces). No surface is invented in unknown or unfitted space, nor behind observed surfaces: a cell
 also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``free_side_depth``
 metres of some ray crossed before its hit (deep behind a surface, where only behind-surface samples
 reach, the field may turn positive again and would give a second, inverted surface).
@@ -33,21 +35,60 @@ OUTSIDE_VALUE = 1.0  # SDF stand-in (m) at unobserved grid points; their cells a
 _CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
 
 
-def _all_corners(mask: np.ndarray) -> np.ndarray:
-    """(G,n,n,n) per grid point -> (G,n-1,n-1,n-1) per cell: all 8 corners set."""
-    c = mask.shape[1] - 1
-    out = np.ones((mask.shape[0], c, c, c), dtype=bool)
-    for dx, dy, dz in _CORNERS:
-        out &= mask[:, dx:dx + c, dy:dy + c, dz:dz + c]
-    return out
-
-
 def _any_corner(mask: np.ndarray) -> np.ndarray:
     """(G,n,n,n) per grid point -> (G,n-1,n-1,n-1) per cell: some corner set."""
     c = mask.shape[1] - 1
     out = np.zeros((mask.shape[0], c, c, c), dtype=bool)
     for dx, dy, dz in _CORNERS:
         out |= mask[:, dx:dx + c, dy:dy + c, dz:dz + c]
+    return out
+
+
+def cell_probes(res: float, leaf: float) -> np.ndarray:
+    """(P,3) offsets (m) from a grid cell's centre to points inside every leaf the cell overlaps:
+    the centre alone when the leaf edge is a whole multiple of the cell's ``res`` (each cell then
+    lies in one leaf: leaves and grid share the origin), else the cell's 8 corners drawn in by a
+    thousandth of the cell (which covers every leaf when ``res <= leaf``)."""
+    ratio = leaf / res
+    if abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1:
+        return np.zeros((1, 3))
+    return (np.array(_CORNERS, dtype=float) - 0.5) * res * (1.0 - 1e-3)
+
+
+def cell_state(field: NeuralSDF, low: np.ndarray, res: float, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Of grid cells with lower corners ``low`` (N,3) m and edge ``res`` m: (N,) bool every leaf
+    they overlap is allocated, (N,) bool every one also counted ``min_samples`` training samples."""
+    probes = cell_probes(res, field.octree.leaf_size)
+    points = (low[None, :, :] + 0.5 * res + probes[:, None, :]).reshape(-1, 3).astype(np.float32)
+    inside, support = field.octree.leaf_state(torch.from_numpy(points))
+    inside = inside.cpu().numpy().reshape(len(probes), -1)
+    fitted = inside & (support.cpu().numpy().reshape(len(probes), -1) >= min_samples)
+    return inside.all(axis=0), fitted.all(axis=0)
+
+
+def query_closed(field: NeuralSDF, points: torch.Tensor, step: float, chunk: int) -> np.ndarray:
+    """(N,) float32 SDF at ``points`` (N,3) m, NaN where no allocated leaf touches the point. A
+    point on the face, edge or corner of an unallocated leaf is read from the first allocated leaf
+    it borders, by moving it ``step`` m into that leaf (the field is continuous across faces: the
+    value differs from the face's by step * |grad u| at most)."""
+    sdf, inside = (t.cpu().numpy() for t in field.query(points, chunk=chunk))
+    missing = np.flatnonzero(~inside)
+    if missing.size:
+        moves = (torch.tensor(_CORNERS, dtype=points.dtype) * 2.0 - 1.0) * step  # (8,3)
+        moved = points[torch.from_numpy(missing)][None, :, :] + moves[:, None, :]  # (8,M,3)
+        allocated = field.octree.leaf_state(moved.reshape(-1, 3))[0].cpu().numpy().reshape(8, -1)
+        found = allocated.any(axis=0)
+        first = allocated.argmax(axis=0)[found]
+        sdf[missing[found]] = field.query(moved[first, np.flatnonzero(found)], chunk=chunk)[0].cpu().numpy()
+    return sdf
+
+
+def _corners_of(cells: np.ndarray) -> np.ndarray:
+    """(G,c,c,c) per cell -> (G,c+1,c+1,c+1) per grid point: a corner of some set cell."""
+    c = cells.shape[1]
+    out = np.zeros((cells.shape[0], c + 1, c + 1, c + 1), dtype=bool)
+    for dx, dy, dz in _CORNERS:
+        out[:, dx:dx + c, dy:dy + c, dz:dz + c] |= cells
     return out
 
 
@@ -130,10 +171,10 @@ class Mesher:
     def mesh_blocks(self, field: NeuralSDF, blocks: np.ndarray, progress=None) -> dict:
         """Mesh the given blocks -> {block key: (vertices (V,3) m, faces (F,3))} (empty blocks omitted).
 
-        The masks come first, from one octree lookup per grid point; the field is evaluated only
-        at the corners of candidate cells (all 8 corners fitted, one in a leaf seen free), the
-        only cells whose triangles are kept: on a street map that is 56 % of the grid points
-        inside the map. ``progress(done, total)``, if given, is called after each group of blocks.
+        The masks come first, from octree lookups (one per cell, and the seen marks at the fitted
+        cells' corners); the field is evaluated only at the corners of candidate cells (fitted, a corner in
+        a leaf seen free), the only cells whose triangles are kept. ``progress(done, total)``, if
+        given, is called after each group of blocks.
         """
         out = {}
         n, c = self.cells + 1, self.cells
@@ -141,19 +182,24 @@ class Mesher:
         for g in range(0, len(blocks), per_group):
             group = blocks[g:g + per_group]
             grid = torch.from_numpy(np.concatenate([self._grid(b) for b in group]))
-            inside, support, seen = field.octree.leaf_state(grid)
             shape = (len(group), n, n, n)
-            fitted = (inside & (support >= self.cfg.min_leaf_samples)).cpu().numpy().reshape(shape)
-            seen = (seen.cpu().numpy().reshape(shape) if self.cfg.free_side_depth > 0
-                    else np.ones(shape, dtype=bool))
-            candidate = _all_corners(fitted) & _any_corner(seen)  # (G,c,c,c)
-            needed = np.zeros(shape, dtype=bool)
-            for dx, dy, dz in _CORNERS:
-                needed[:, dx:dx + c, dy:dy + c, dz:dz + c] |= candidate
+            lows = grid.numpy().reshape(shape + (3,))[:, :c, :c, :c].reshape(-1, 3)
+            fitted = cell_state(field, lows, self.res, self.cfg.min_leaf_samples)[1].reshape(len(group), c, c, c)
+            seen = np.ones(shape, dtype=bool)
+            if self.cfg.free_side_depth > 0:  # looked up at the fitted cells' corners only
+                at = np.flatnonzero(_corners_of(fitted))
+                seen = np.zeros(shape, dtype=bool)
+                seen.flat[at] = field.octree.seen_free(grid[torch.from_numpy(at)]).cpu().numpy()
+            candidate = fitted & _any_corner(seen)  # (G,c,c,c)
+            needed = _corners_of(candidate)
             at = np.flatnonzero(needed)
             sdf = np.full(needed.size, OUTSIDE_VALUE, dtype=np.float32)
             if at.size:
-                sdf[at] = field.query(grid[torch.from_numpy(at)], chunk=self.cfg.chunk_points)[0].cpu().numpy()
+                sdf[at] = query_closed(field, grid[torch.from_numpy(at)], 1e-3 * self.res, self.cfg.chunk_points)
+            unread = np.isnan(sdf).reshape(shape)  # float rounding far from the origin: drop the cells
+            if unread.any():
+                candidate &= ~_any_corner(unread)
+                sdf[np.isnan(sdf)] = OUTSIDE_VALUE
             sdf = sdf.reshape(shape)
             for b, values, need, cand, free in zip(group, sdf, needed, candidate, seen & (sdf > 0)):
                 mesh = self._mesh_block(b, values, need, cand, free)

@@ -159,13 +159,12 @@ class FeatureOctree(nn.Module):
         ids, found = self.leaves.find(self.leaf_codes(points))
         return torch.where(found, self._support[ids], torch.zeros_like(ids))
 
-    def leaf_state(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def leaf_state(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N,3) -> what the mesher asks of each point's leaf, in one lookup: allocated (N,) bool,
-        training samples counted (N,) int64 (0 outside the map), seen free (N,) bool."""
-        codes = self.leaf_codes(points)
-        ids, inside = self.leaves.find(codes)
+        training samples counted (N,) int64 (0 outside the map)."""
+        ids, inside = self.leaves.find(self.leaf_codes(points))
         support = torch.where(inside, self._support[ids], torch.zeros_like(ids)) if len(self.leaves) else ids
-        return inside, support, self.seen.find(codes)[1]
+        return inside, support
 
     def inside(self, points: torch.Tensor) -> torch.Tensor:
         """(N,3) -> (N,) bool: the point's leaf node is allocated."""

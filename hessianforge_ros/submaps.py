@@ -245,7 +245,7 @@ class RegionalField:
     """A field (for :class:`mesher.Mesher`) over the resident map and swapped regions: each point
     is answered by the field of its region, swapped ones loaded on demand (``CACHED_REGIONS`` at
     a time). Offers what the mesher asks of a field: ``octree`` (itself: ``leaf_size``,
-    ``leaf_coord_parts``, ``leaf_state``) and ``query``."""
+    ``leaf_coord_parts``, ``leaf_state``, ``seen_free``) and ``query``."""
 
     def __init__(self, live: NeuralSDF, swapped: dict[int, Path], shift: int):
         self.live, self.swapped, self.shift = live, dict(swapped), shift
@@ -287,11 +287,16 @@ class RegionalField:
     def leaf_state(self, points: torch.Tensor):
         inside = torch.zeros(points.shape[0], dtype=torch.bool)
         support = torch.zeros(points.shape[0], dtype=torch.int64)
+        for field, idx in self._by_region(points):
+            a, b = field.octree.leaf_state(points[idx])
+            inside[idx], support[idx] = a.cpu(), b.cpu()
+        return inside, support
+
+    def seen_free(self, points: torch.Tensor):
         seen = torch.zeros(points.shape[0], dtype=torch.bool)
         for field, idx in self._by_region(points):
-            a, b, c = field.octree.leaf_state(points[idx])
-            inside[idx], support[idx], seen[idx] = a.cpu(), b.cpu(), c.cpu()
-        return inside, support, seen
+            seen[idx] = field.octree.seen_free(points[idx]).cpu()
+        return seen
 
     def query(self, points: torch.Tensor, chunk: int = 262144):
         sdf = torch.full((points.shape[0],), float("nan"))

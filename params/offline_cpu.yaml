@@ -17,7 +17,10 @@
       # ~5 % of free samples land in the octree (the rest are dropped): 32 per ray carve the free
       # side of edges that surface samples behind nearby hits inflate (30 scans: C-L1 -3 %)
       free_samples: 32
-      max_range: 40.0
+      # hits out to 80 m (the paper's 40 m before): on 60 scans recall on observed surface went
+      # 47.0 -> 66.4 % on the square and 54.1 -> 75.4 % on the hills, precision within 0.5
+      # points, mapping no slower (docs/coverage.md)
+      max_range: 80.0
     loss:
       hessian_samples: 64
       # chosen on 30 scans of the benchmark street (README): 1e-6 is neutral, 1e-4 over-smooths

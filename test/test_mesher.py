@@ -16,7 +16,7 @@ import torch
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros.field import NeuralSDF
-from hessianforge_ros.mesher import Mesher
+from hessianforge_ros.mesher import Mesher, query_closed
 from hessianforge_ros import morton
 from hessianforge_ros.ingest import scan_leaves
 from hessianforge_ros.mapper import Mapper
@@ -165,11 +165,14 @@ def test_the_field_is_evaluated_only_where_a_kept_cell_needs_it(scene_field, sce
     mesher = Mesher(mesher_config().mesher)
     mesh = mesher.full_mesh(scene_field)
     assert same_mesh(mesh, scene_mesh)
-    points = torch.cat(evaluated)
-    assert scene_field.octree.inside(points).all()
-    inside = sum(int(scene_field.octree.inside(torch.from_numpy(mesher._grid(b))).sum())
-                 for b in mesher.blocks(scene_field))
-    assert len(points) < 0.9 * inside  # allocated leaves away from the fitted, seen surface skipped
+    asked = torch.cat(evaluated)
+    # grid points, some moved a thousandth of a cell into the allocated leaf they border
+    assert np.abs(asked.numpy() / RES - np.round(asked.numpy() / RES)).max() < 2e-3
+    points = asked[scene_field.octree.inside(asked)]  # where the decoder ran
+    monkeypatch.undo()
+    readable = sum(int(np.isfinite(query_closed(scene_field, torch.from_numpy(mesher._grid(b)), 1e-3 * RES, 10**6)).sum())
+                   for b in mesher.blocks(scene_field))
+    assert len(points) < 0.9 * readable  # allocated leaves away from the fitted, seen surface skipped
     # every vertex lies on an edge between two evaluated grid points
     grid = {tuple(p) for p in np.round(points.numpy() / RES).astype(np.int64)}
     on_grid = np.round(mesh.vertices / RES)
@@ -221,6 +224,24 @@ def test_unobserved_holes_stay_open():
     assert len(mesh.faces) > 1000
     v = mesh.vertices
     assert not ((np.abs(v[:, 0]) < 0.99) & (np.abs(v[:, 1]) < 0.99)).any()
+
+
+def test_a_leaf_is_meshed_up_to_its_faces_where_no_leaf_lies_beyond():
+    """A row of three leaves with a plane through their upper half, nothing allocated around: every
+    cell inside them is meshed (the corners on their outer faces read from the row's side), and
+    no vertex leaves the row's closed box."""
+    cfg = mesher_config(**{"mesher.min_component_faces": 0})
+    field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.13)
+    w = field.octree.leaf_size
+    row = np.c_[(np.arange(3) + 0.5) * w, np.full(3, 0.5 * w), np.full(3, 0.5 * w)].astype(np.float32)
+    above = row + np.float32([0.0, 0.0, w])  # the free side the rays crossed
+    fill(field, torch.from_numpy(row), seen=torch.from_numpy(np.concatenate([row, above])))
+    mesh = Mesher(cfg.mesher).full_mesh(field)
+    assert mesh.area == pytest.approx(3 * w * w, rel=1e-3)
+    # within the step the outer corners were read a thousandth of a cell inside (|grad u| = 1)
+    assert np.abs(mesh.vertices[:, 2] - 0.13).max() < 1.1e-3 * RES
+    assert (mesh.vertices.min(axis=0) >= -1e-5).all()
+    assert (mesh.vertices.max(axis=0) <= np.array([3 * w, w, w]) + 1e-5).all()
 
 
 def test_allocated_leaves_without_training_samples_are_not_meshed():

@@ -145,7 +145,9 @@ def test_the_whole_mesh_and_a_checkpoint_include_swapped_regions(trained, tmp_pa
         for p in tr.field.decoder.parameters():
             p.add_(0.05 * torch.randn_like(p))
     after = view.query(points)[0]
-    assert torch.equal(after[out], before[out]) and not torch.allclose(after[~out], before[~out])
+    read = before.isfinite()  # vertices on the map's outer faces lie in no leaf (NaN): left out
+    assert torch.equal(after[out & read], before[out & read])
+    assert not torch.allclose(after[~out & read], before[~out & read])
     with torch.no_grad():
         for p, value in zip(tr.field.decoder.parameters(), saved):
             p.copy_(value)
