@@ -31,6 +31,7 @@ PACKAGE = "hessianforge_ros"
 EXECUTABLES = ("mapper", "simulate", "convert", "replay", "map", "evaluate", "mesh")
 STATUS = re.compile(r"status: scans (\d+) received, (\d+) ingested \((\d+) thinned\), (\d+) dropped, "
                     r"(\d+) malformed, (\d+) failed, (\d+) in flight")
+STEPS = re.compile(r"\| training [\d.]+ steps/s, (\d+) steps")
 
 # CPU-small mapping settings, so that the end-to-end test takes about a minute on 2 shared cores
 # (the biharmonic term would make every step about 5 times dearer; the engine tests cover it).
@@ -215,6 +216,12 @@ def _status(log: Path):
     return tuple(int(v) for v in found[-1]) if found else None
 
 
+def _steps(log: Path) -> int:
+    """The training steps of the last status line in the log (0 before the first)."""
+    found = STEPS.findall(log.read_text(errors="replace")) if log.exists() else []
+    return int(found[-1]) if found else 0
+
+
 class MapperRun:
     """The installed mapper as a subprocess (its log in a file) and an in-process rclpy driver node
     on the same random domain; everything started is stopped on exit."""
@@ -377,8 +384,12 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     # more final steps than the test waits for: the second signal has to cut them short; the
     # sensor mounted on a base, turned a quarter turn
     mount = [0.4, 0.0, 1.2, 0.0, 0.0, 90.0]
+    # and room for what the test checks, whatever the machine's load: in the front end for every
+    # cloud published (a slow first scan held 8), in the shutdown timeout for the mesh (a loaded
+    # machine's estimate went past the 15 s default, and the node rightly saved map.pt instead)
     settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 10**6,
-                "node.base_frame": "base_link", "node.base_to_sensor": mount, "node.path_spacing": 0.0}
+                "node.base_frame": "base_link", "node.base_to_sensor": mount, "node.path_spacing": 0.0,
+                "node.max_in_flight": 32, "node.shutdown_timeout": 60.0}
     base_to_sensor = mount_matrix(mount)
     with MapperRun(prefix, tmp_path, monkeypatch, settings, remap=["points:=/sim/points"]) as run:
         node = run.node

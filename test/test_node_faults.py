@@ -20,7 +20,7 @@ import pytest
 
 from fuzzing import fuzzed_clouds, sample, to_rclpy
 from conftest import fill_disk, remount
-from test_node import (DISCOVERY_SETTLE, SMALL_SETTINGS, MapperRun, _scans, _status, _street,
+from test_node import (DISCOVERY_SETTLE, SMALL_SETTINGS, MapperRun, _scans, _status, _steps, _street,
                        executable, prefix, ros_env)  # noqa: F401  (prefix: a fixture)
 
 FUZZED = 40
@@ -96,6 +96,9 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
         # (once the training thread went through the scans: before, the field may have no
         # surface yet, and a mesh save is refused for that instead)
         run.spin_until(lambda: counts()[6] == 0, 120.0, lambda: f"no scan in flight ({counts()})")
+        trained = SMALL_SETTINGS["trainer.steps_per_scan"] * counts()[1]
+        run.spin_until(lambda: _steps(run.log) >= trained, 120.0,
+                       lambda: f"{trained} training steps ({_steps(run.log)} so far)")
         for answer in both_at_once():
             assert not answer.success and "No space left on device" in answer.message, answer.message
         unchanged()
