@@ -119,7 +119,7 @@ def causes_of(mapper, points: np.ndarray, hit_distance: np.ndarray) -> np.ndarra
     inside, fitted = cell_state(field, low, res, cfg.min_leaf_samples)
     grid = torch.from_numpy(np.concatenate([low + np.array(c) * res for c in _CORNERS]).astype(np.float32))
     seen = field.octree.seen_free(grid).numpy().reshape(8, -1)
-    sdf = query_closed(field, grid, 1e-3 * res, cfg.chunk_points).reshape(8, -1)
+    sdf = query_closed(field, grid, res, cfg.chunk_points).reshape(8, -1)
     seen = seen if cfg.free_side_depth > 0 else np.ones_like(seen)
     finite = np.where(np.isfinite(sdf), sdf, 1.0)
     tests = [hit_distance > THRESHOLD, ~inside, ~fitted, ~seen.any(axis=0),

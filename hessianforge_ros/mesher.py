@@ -33,6 +33,7 @@ from .voxels import CellKeys
 
 OUTSIDE_VALUE = 1.0  # SDF stand-in (m) at unobserved grid points; their cells are dropped anyway
 _CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+FACE_STEP = 1e-3  # of a grid cell: how far a point on a leaf's face is moved to read the leaf beside
 
 
 def _any_corner(mask: np.ndarray) -> np.ndarray:
@@ -47,12 +48,12 @@ def _any_corner(mask: np.ndarray) -> np.ndarray:
 def cell_probes(res: float, leaf: float) -> np.ndarray:
     """(P,3) offsets (m) from a grid cell's centre to points inside every leaf the cell overlaps:
     the centre alone when the leaf edge is a whole multiple of the cell's ``res`` (each cell then
-    lies in one leaf: leaves and grid share the origin), else the cell's 8 corners drawn in by a
-    thousandth of the cell (which covers every leaf when ``res <= leaf``)."""
+    lies in one leaf: leaves and grid share the origin), else the cell's 8 corners drawn in by
+    ``FACE_STEP`` of the cell (which covers every leaf when ``res <= leaf``)."""
     ratio = leaf / res
     if abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1:
         return np.zeros((1, 3))
-    return (np.array(_CORNERS, dtype=float) - 0.5) * res * (1.0 - 1e-3)
+    return (np.array(_CORNERS, dtype=float) - 0.5) * res * (1.0 - FACE_STEP)
 
 
 def cell_state(field: NeuralSDF, low: np.ndarray, res: float, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
@@ -66,15 +67,16 @@ def cell_state(field: NeuralSDF, low: np.ndarray, res: float, min_samples: int) 
     return inside.all(axis=0), fitted.all(axis=0)
 
 
-def query_closed(field: NeuralSDF, points: torch.Tensor, step: float, chunk: int) -> np.ndarray:
+def query_closed(field: NeuralSDF, points: torch.Tensor, res: float, chunk: int) -> np.ndarray:
     """(N,) float32 SDF at ``points`` (N,3) m, NaN where no allocated leaf touches the point. A
     point on the face, edge or corner of an unallocated leaf is read from the first allocated leaf
-    it borders, by moving it ``step`` m into that leaf (the field is continuous across faces: the
-    value differs from the face's by step * |grad u| at most)."""
+    it borders, by moving it ``FACE_STEP * res`` m (``res``: the grid's cell edge) into that leaf
+    (the field is continuous across faces: the value differs from the face's by that step times
+    |grad u| at most)."""
     sdf, inside = (t.cpu().numpy() for t in field.query(points, chunk=chunk))
     missing = np.flatnonzero(~inside)
     if missing.size:
-        moves = (torch.tensor(_CORNERS, dtype=points.dtype) * 2.0 - 1.0) * step  # (8,3)
+        moves = (torch.tensor(_CORNERS, dtype=points.dtype) * 2.0 - 1.0) * (FACE_STEP * res)  # (8,3)
         moved = points[torch.from_numpy(missing)][None, :, :] + moves[:, None, :]  # (8,M,3)
         allocated = field.octree.leaf_state(moved.reshape(-1, 3))[0].cpu().numpy().reshape(8, -1)
         found = allocated.any(axis=0)
@@ -195,7 +197,7 @@ class Mesher:
             at = np.flatnonzero(needed)
             sdf = np.full(needed.size, OUTSIDE_VALUE, dtype=np.float32)
             if at.size:
-                sdf[at] = query_closed(field, grid[torch.from_numpy(at)], 1e-3 * self.res, self.cfg.chunk_points)
+                sdf[at] = query_closed(field, grid[torch.from_numpy(at)], self.res, self.cfg.chunk_points)
             unread = np.isnan(sdf).reshape(shape)  # float rounding far from the origin: drop the cells
             if unread.any():
                 candidate &= ~_any_corner(unread)

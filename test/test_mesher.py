@@ -16,7 +16,7 @@ import torch
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
 from hessianforge_ros.field import NeuralSDF
-from hessianforge_ros.mesher import Mesher, query_closed
+from hessianforge_ros.mesher import FACE_STEP, Mesher, query_closed
 from hessianforge_ros import morton
 from hessianforge_ros.ingest import scan_leaves
 from hessianforge_ros.mapper import Mapper
@@ -166,11 +166,11 @@ def test_the_field_is_evaluated_only_where_a_kept_cell_needs_it(scene_field, sce
     mesh = mesher.full_mesh(scene_field)
     assert same_mesh(mesh, scene_mesh)
     asked = torch.cat(evaluated)
-    # grid points, some moved a thousandth of a cell into the allocated leaf they border
-    assert np.abs(asked.numpy() / RES - np.round(asked.numpy() / RES)).max() < 2e-3
+    # grid points, some moved FACE_STEP of a cell into the allocated leaf they border
+    assert np.abs(asked.numpy() / RES - np.round(asked.numpy() / RES)).max() < 2 * FACE_STEP
     points = asked[scene_field.octree.inside(asked)]  # where the decoder ran
     monkeypatch.undo()
-    readable = sum(int(np.isfinite(query_closed(scene_field, torch.from_numpy(mesher._grid(b)), 1e-3 * RES, 10**6)).sum())
+    readable = sum(int(np.isfinite(query_closed(scene_field, torch.from_numpy(mesher._grid(b)), RES, 10**6)).sum())
                    for b in mesher.blocks(scene_field))
     assert len(points) < 0.9 * readable  # allocated leaves away from the fitted, seen surface skipped
     # every vertex lies on an edge between two evaluated grid points
@@ -238,8 +238,8 @@ def test_a_leaf_is_meshed_up_to_its_faces_where_no_leaf_lies_beyond():
     fill(field, torch.from_numpy(row), seen=torch.from_numpy(np.concatenate([row, above])))
     mesh = Mesher(cfg.mesher).full_mesh(field)
     assert mesh.area == pytest.approx(3 * w * w, rel=1e-3)
-    # within the step the outer corners were read a thousandth of a cell inside (|grad u| = 1)
-    assert np.abs(mesh.vertices[:, 2] - 0.13).max() < 1.1e-3 * RES
+    # within the step the outer corners were read FACE_STEP of a cell inside (|grad u| = 1)
+    assert np.abs(mesh.vertices[:, 2] - 0.13).max() < 1.1 * FACE_STEP * RES
     assert (mesh.vertices.min(axis=0) >= -1e-5).all()
     assert (mesh.vertices.max(axis=0) <= np.array([3 * w, w, w]) + 1e-5).all()
 
