@@ -2,7 +2,8 @@
 ``bench_quality`` over training seeds, for each corner interpolation.
 
     python bench/bench_prior.py [--scene street|square|hills] [--seeds 0 1 2]
-                                [--variants trilinear smoothstep smootherstep] [--params FILE]
+                                [--variants trilinear smoothstep smootherstep bspline2 bspline3]
+                                [--params FILE]
                                 [--frames 100] [--columns 1024] [--set KEY=VALUE ...] [--out DIR]
 
 Run it in the built environment. One scene is simulated into OUT/sim (``bench_quality``'s
@@ -16,7 +17,10 @@ exists is read back instead of being made again. The variants:
 - ``smoothstep``: 3t^2 - 2t^3 per axis, C1 across node faces (the Laplacian still jumps there, so
   the biharmonic's stencils stay inside one leaf, ``loss.fd_within_cell``);
 - ``smootherstep``: 6t^5 - 15t^4 + 10t^3, C2 (the Laplacian is continuous across faces, so the
-  stencils may cross them: ``loss.fd_within_cell=false``).
+  stencils may cross them: ``loss.fd_within_cell=false``);
+- ``bspline2``: a quadratic B-spline over the 3 node centres around a point per axis (27 features
+  a point and level), C1 with a slope across faces (stencils inside one leaf);
+- ``bspline3``: a cubic B-spline over 4 corners per axis (64), C2 (stencils may cross faces).
 
 The Hessian row *gains beyond seed spread* when it lowers Chamfer-L1 on every seed and its mean gain
 exceeds the V-cycle row's seed-to-seed standard deviation. Writes OUT/prior.md, OUT/prior.json and
@@ -40,6 +44,8 @@ VARIANTS = {
     "trilinear": ["octree.interpolation=trilinear"],
     "smoothstep": ["octree.interpolation=smoothstep"],
     "smootherstep": ["octree.interpolation=smootherstep", "loss.fd_within_cell=false"],
+    "bspline2": ["octree.interpolation=bspline2"],
+    "bspline3": ["octree.interpolation=bspline3", "loss.fd_within_cell=false"],
 }
 ROWS = ("vcycle", "hessian")
 METRICS = ("chamfer_l1_m", "accuracy_cm", "completeness_cm", "f_score", "smoothness")

@@ -56,8 +56,10 @@ class OctreeConfig:
     interpolation: str = _f("trilinear", "corner weights along each axis: trilinear (C0 across node "
                             "faces), smoothstep (3t^2 - 2t^3, C1), smootherstep (6t^5 - 15t^4 + 10t^3, C2: "
                             "the Laplacian is continuous across faces); the eased two have no slope across "
-                            "faces and measured worse (docs/smoothness_prior.md)",
-                            choices=["trilinear", "smoothstep", "smootherstep"])
+                            "faces and measured worse (docs/smoothness_prior.md); bspline2 (quadratic "
+                            "B-spline over 3 node centres per axis, C1) and bspline3 (cubic over 4 corners, C2) "
+                            "keep the slope across faces, for 27 and 64 corner features a point and level",
+                            choices=["trilinear", "smoothstep", "smootherstep", "bspline2", "bspline3"])
     feature_init_std: float = _f(1e-4, "std of the random initial corner features", min=0.0)
 
 

@@ -32,7 +32,7 @@ class NeuralSDF(nn.Module):
                     order: int = 1, rows: int | None = None):
         """The field at looked-up points with its spatial derivatives, by forward mode (``jets``).
 
-        Args: lookup of N points (``octree.locate``); corner_features: per level (N,8,H), default
+        Args: lookup of N points (``octree.locate``); corner_features: per level (N,K,H), default
         the octree's own (pass a gathered subset to train only the rows used); order 1: the
         gradient, 2: also the Laplacian, of the first ``rows`` points (default all N).
         Returns sdf (N,) m, gradient (M,3), Laplacian (M,) 1/m (None below ``order``).
@@ -46,7 +46,7 @@ class NeuralSDF(nn.Module):
     def evaluate(self, points: torch.Tensor, lookup: Lookup, corner_features: list[torch.Tensor]
                  ) -> torch.Tensor:
         """(N,) sdf at ``points`` (N,3) looked up in ``lookup``, from given per-level corner
-        features (N,8,H), differentiable in the points (for nested reverse-mode derivatives)."""
+        features (N,K,H), differentiable in the points (for nested reverse-mode derivatives)."""
         levels = []
         for level, feats in enumerate(corner_features):
             frac = points / self.octree.node_size(level)

@@ -3,7 +3,10 @@
 Level ``n`` (0 = finest) is an axis-aligned grid of nodes of edge ``W * 2**n`` metres, all grids
 anchored at the world origin, so a level-n node contains exactly 8 level-(n-1) children. Only nodes
 that observed surface samples fall in are allocated. Each allocated node's 8 corners own a feature
-vector of size H; corners are shared by neighbouring nodes of the same level.
+vector of size H; corners are shared by neighbouring nodes of the same level. With B-spline
+interpolation (``octree.interpolation``) a node draws on a wider lattice of its level: the 27
+node centres around it (quadratic, C1) or the 64 corners of the 3 x 3 x 3 nodes around it (cubic,
+C2); "corners" below means those lattice points.
 
 Per level, the hash table is a sorted tensor of corner Morton codes with the row of each corner in a
 growing feature matrix; a lookup is one vectorised ``searchsorted``. The finest level also keeps the
@@ -32,13 +35,22 @@ from .sorted_keys import SortedKeys, grow
 from .config import OctreeConfig
 from .jets import Jet
 
-# The 8 corner offsets of a node, in (x, y, z) bit order: corner c has offset ((c>>0)&1, (c>>1)&1, (c>>2)&1).
-CORNERS = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
+# Per interpolation, the lattice points along one axis that weigh on a point in node i: i + offset.
+# The lattice is the nodes' corners (corner j at j * size), for bspline2 the nodes' centres (j + 0.5).
+AXIS_OFFSETS = {"trilinear": (0, 1), "smoothstep": (0, 1), "smootherstep": (0, 1),
+                "bspline2": (-1, 0, 1), "bspline3": (-1, 0, 1, 2)}
+
+
+def lattice_offsets(interpolation: str) -> torch.Tensor:
+    """(K,3) int64 offsets from a node's index to the K = k^3 lattice points that weigh on the
+    points inside it, x varying fastest (for 2 per axis, offset c is ((c>>0)&1, (c>>1)&1, (c>>2)&1))."""
+    axis = AXIS_OFFSETS[interpolation]
+    return torch.tensor([[x, y, z] for z in axis for y in axis for x in axis], dtype=torch.int64)
 
 
 @dataclass
 class Lookup:
-    """Where query points (N,3) fall: ``rows`` (N,L,8) feature rows of their nodes' corners at
+    """Where query points (N,3) fall: ``rows`` (N,L,K) feature rows of their nodes' corners at
     each level, ``frac`` (N,L,3) their position inside those nodes in [0,1), ``inside`` (N,) bool.
     Rows of points outside the map are 0 (any row): callers must use ``inside``."""
     rows: torch.Tensor
@@ -49,7 +61,8 @@ class Lookup:
 class FeatureOctree(nn.Module):
     """Learnable corner features on the L finest levels of a sparse octree.
 
-    Shapes: N query points; L levels; H feature size. Coordinates in metres, world frame.
+    Shapes: N query points; L levels; K corners a node (8, or 27 / 64 for B-splines); H feature
+    size. Coordinates in metres, world frame.
     """
 
     def __init__(self, cfg: OctreeConfig, device: torch.device | str = "cpu"):
@@ -59,12 +72,14 @@ class FeatureOctree(nn.Module):
         self.leaf_size = float(cfg.leaf_size)
         self.levels = int(cfg.levels)
         self.dim = int(cfg.feature_dim)
+        self.offsets = lattice_offsets(cfg.interpolation).to(self.device_)  # (K,3)
+        self.stencil_size = int(self.offsets.shape[0])  # K
         self.corners = [SortedKeys(self.device_) for _ in range(self.levels)]
         self.leaves = SortedKeys(self.device_)  # values: leaf ids
         self.seen = SortedKeys(self.device_)  # leaves seen free, allocated or not (values unused)
-        # per leaf id, doubling capacity: training samples counted, corner rows (L,8) at each level
+        # per leaf id, doubling capacity: training samples counted, corner rows (L,K) at each level
         self._support = torch.zeros(0, dtype=torch.int64, device=self.device_)
-        self._leaf_rows = torch.zeros(0, self.levels, 8, dtype=torch.int32, device=self.device_)
+        self._leaf_rows = torch.zeros(0, self.levels, self.stencil_size, dtype=torch.int32, device=self.device_)
         self.counts = [0] * self.levels
         # Feature rows grow by doubling; rows at and beyond counts[n] are unused and never get gradients.
         self.features = nn.ParameterList(
@@ -111,9 +126,8 @@ class FeatureOctree(nn.Module):
         self._leaf_rows = grow(self._leaf_rows, first_id + m)
         # an allocated leaf has its nodes and their corners at every level: only new leaves add any
         leaf_ijk = morton.decode(new_leaves)
-        offsets = CORNERS.to(self.device_)
         for level in range(self.levels):
-            corner_codes = morton.encode(((leaf_ijk >> level)[:, None, :] + offsets).reshape(-1, 3))
+            corner_codes = morton.encode(((leaf_ijk >> level)[:, None, :] + self.offsets).reshape(-1, 3))
             table = self.corners[level]
             rows, found = table.find(corner_codes)
             new = morton.unique(corner_codes[~found])
@@ -129,7 +143,7 @@ class FeatureOctree(nn.Module):
                 with torch.no_grad():
                     self.features[level][start:self.counts[level]] = torch.randn(
                         new.numel(), self.dim, device=self.device_).to(old.dtype) * self.cfg.feature_init_std
-            self._leaf_rows[first_id:first_id + m, level] = rows.view(m, 8).to(torch.int32)
+            self._leaf_rows[first_id:first_id + m, level] = rows.view(m, self.stencil_size).to(torch.int32)
 
     def add_support(self, points: torch.Tensor, counted: torch.Tensor | None = None) -> torch.Tensor:
         """Count each of ``points`` (N,3) (or those where ``counted`` (N,) bool) in the support of
@@ -175,27 +189,43 @@ class FeatureOctree(nn.Module):
         x = points.detach().to(self.device_)
         ids, inside = self.leaves.find(self.leaf_codes(x))
         rows = self._leaf_rows[ids].long() if len(self.leaves) else torch.zeros(
-            x.shape[0], self.levels, 8, dtype=torch.int64, device=self.device_)
+            x.shape[0], self.levels, self.stencil_size, dtype=torch.int64, device=self.device_)
         frac = torch.stack([self._cell(x, level)[1] for level in range(self.levels)], dim=1)
         return Lookup(rows, frac, inside)
 
     def corner_features(self, lookup: Lookup) -> list[torch.Tensor]:
-        """Per level, the features (N,8,H) of the looked-up corners (differentiable in them)."""
+        """Per level, the features (N,K,H) of the looked-up corners (differentiable in them)."""
         n = lookup.rows.shape[0]
-        return [self.features[level][lookup.rows[:, level].reshape(-1)].view(n, 8, self.dim)
+        return [self.features[level][lookup.rows[:, level].reshape(-1)].view(n, self.stencil_size, self.dim)
                 for level in range(self.levels)]
 
     def _axis_factors(self, frac: torch.Tensor, order: int, size: float):
-        """The 1-D interpolation factors (N,3,2) of each axis's lower and upper corner at positions
-        ``frac`` (N,3), and their first and second derivatives in metres (None above ``order``,
-        and the second None where it is zero)."""
+        """The 1-D interpolation factors (N,3,k) of each axis's k lattice points (``AXIS_OFFSETS``)
+        at positions ``frac`` (N,3), and their first and second derivatives in metres (None above
+        ``order``, and the second None where it is zero)."""
         t = frac[..., None]
-        if self.cfg.interpolation == "trilinear":  # linear per axis, no second derivative
+        kind = self.cfg.interpolation
+        if kind.startswith("bspline"):  # uniform B-splines: C1 (quadratic), C2 (cubic) across faces
+            u = 1.0 - t
+            if kind == "bspline2":
+                value = [0.5 * u * u, 0.5 + t * u, 0.5 * t * t]
+                slope = [-u, 1.0 - 2.0 * t, t]
+                curve = [torch.ones_like(t), torch.full_like(t, -2.0), torch.ones_like(t)]
+            else:
+                tt = t * t
+                value = [u * u * u / 6.0, (4.0 - 6.0 * tt + 3.0 * tt * t) / 6.0,
+                         (1.0 + 3.0 * t + 3.0 * tt - 3.0 * tt * t) / 6.0, tt * t / 6.0]
+                slope = [-0.5 * u * u, t * (1.5 * t - 2.0), 0.5 + t - 1.5 * tt, 0.5 * tt]
+                curve = [u, 3.0 * t - 2.0, 1.0 - 3.0 * t, t]
+            d1 = torch.cat(slope, dim=-1) / size if order >= 1 else None
+            d2 = torch.cat(curve, dim=-1) / size ** 2 if order >= 2 else None
+            return torch.cat(value, dim=-1), d1, d2
+        if kind == "trilinear":  # linear per axis, no second derivative
             value = torch.cat([1.0 - t, t], dim=-1)
             d1 = (torch.tensor([-1.0, 1.0], dtype=frac.dtype, device=frac.device) / size).expand_as(value) \
                 if order >= 1 else None
             return value, d1, None
-        if self.cfg.interpolation == "smoothstep":  # s(t) = 3t^2 - 2t^3: C1 across node faces
+        if kind == "smoothstep":  # s(t) = 3t^2 - 2t^3: C1 across node faces
             s, slope, curve = t * t * (3.0 - 2.0 * t), 6.0 * t * (1.0 - t), 6.0 - 12.0 * t
         else:  # smootherstep, s(t) = 6t^5 - 15t^4 + 10t^3: C2 across node faces (s'' = 0 there)
             s = t * t * t * (t * (6.0 * t - 15.0) + 10.0)
@@ -206,14 +236,14 @@ class FeatureOctree(nn.Module):
 
     @staticmethod
     def _corners(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """Per-axis factors (N,2) each -> their products at the 8 corners (N,8), in CORNERS order
-        (x varies fastest)."""
-        return (z[:, :, None, None] * y[:, None, :, None] * x[:, None, None, :]).reshape(-1, 8)
+        """Per-axis factors (N,k) each -> their products at the K = k^3 corners (N,K), in
+        ``lattice_offsets`` order (x varies fastest)."""
+        return (z[:, :, None, None] * y[:, None, :, None] * x[:, None, None, :]).reshape(x.shape[0], -1)
 
     def weights(self, frac: torch.Tensor, level: int, order: int = 0):
-        """Corner weights (N,8) of positions ``frac`` (N,3) in level-``level`` nodes and, up to
-        ``order``, their derivatives along each axis in metres: first (3,N,8), pure second
-        (3,N,8) (d^2/dx_i^2; None for trilinear weights, which have none)."""
+        """Corner weights (N,K) of positions ``frac`` (N,3) in level-``level`` nodes and, up to
+        ``order``, their derivatives along each axis in metres: first (3,N,K), pure second
+        (3,N,K) (d^2/dx_i^2; None for trilinear weights, which have none)."""
         value, d1, d2 = self._axis_factors(frac, order, self.node_size(level))
         v = value.unbind(1)
         w = self._corners(*v)
@@ -247,7 +277,7 @@ class FeatureOctree(nn.Module):
         """Corner features and interpolation weights of each point at each level.
 
         Args: points (N,3) metres (may require grad: the weights are differentiable in it).
-        Returns: features (N,L,8,H), weights (N,L,8), inside (N,) bool. Points outside allocated
+        Returns: features (N,L,K,H), weights (N,L,K), inside (N,) bool. Points outside allocated
         leaves get zero features; callers must use ``inside`` rather than trust those values.
         """
         lookup = self.locate(points)
@@ -313,16 +343,15 @@ class FeatureOctree(nn.Module):
         seen = seen.to(tree.device_)
         tree.seen.replace(seen, torch.zeros_like(seen))
         leaf_ijk = morton.decode(keys)
-        tree._leaf_rows = torch.zeros(m, tree.levels, 8, dtype=torch.int32, device=tree.device_)
-        offsets = CORNERS.to(tree.device_)
+        tree._leaf_rows = torch.zeros(m, tree.levels, tree.stencil_size, dtype=torch.int32, device=tree.device_)
         for level in range(tree.levels):
             tree.corners[level].replace(state["corner_keys"][level].to(tree.device_),
                                         state["corner_rows"][level].to(tree.device_))
             feats = state["features"][level].to(tree.device_)
             tree.features[level] = nn.Parameter(feats.clone())
             tree.counts[level] = feats.shape[0]
-            codes = morton.encode(((leaf_ijk >> level)[:, None, :] + offsets).reshape(-1, 3))
-            tree._leaf_rows[:, level] = tree.corners[level].find(codes)[0].view(m, 8).to(torch.int32)
+            codes = morton.encode(((leaf_ijk >> level)[:, None, :] + tree.offsets).reshape(-1, 3))
+            tree._leaf_rows[:, level] = tree.corners[level].find(codes)[0].view(m, tree.stencil_size).to(torch.int32)
         return tree
 
     # ------------------------------------------------------------------ parts of the map

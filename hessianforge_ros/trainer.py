@@ -208,8 +208,9 @@ class Trainer:
             g = RowAdam.gather(octree.features[level], rows)
             # two gathers, not one split: the data and Hessian graphs stay apart for their
             # separate backward passes
-            feats.append(g.values[g.inverse[: n * 8]].view(n, 8, octree.dim))
-            feats_h.append(g.values[g.inverse[n * 8:]].view(nh, 8, octree.dim))
+            k = octree.stencil_size
+            feats.append(g.values[g.inverse[: n * k]].view(n, k, octree.dim))
+            feats_h.append(g.values[g.inverse[n * k:]].view(nh, k, octree.dim))
             gathered.append(g)
         t = self._tick("feature gather", t)
 
