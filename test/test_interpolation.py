@@ -9,7 +9,7 @@ from hessianforge_ros import morton
 from hessianforge_ros.config import DecoderConfig, OctreeConfig
 from hessianforge_ros.field import NeuralSDF
 from hessianforge_ros.losses import gradient, laplacian
-from hessianforge_ros.octree import AXIS_OFFSETS
+from hessianforge_ros.interpolation import AXIS_OFFSETS
 
 KINDS = ["trilinear", "smoothstep", "smootherstep", "bspline2", "bspline3"]
 
