@@ -385,8 +385,9 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
     # sensor mounted on a base, turned a quarter turn
     mount = [0.4, 0.0, 1.2, 0.0, 0.0, 90.0]
     # and room for what the test checks, whatever the machine's load: in the front end for every
-    # cloud published (a front end behind the sensor once held 8), in the shutdown timeout for the mesh (a loaded
-    # machine's estimate went past the 15 s default, and the node rightly saved map.pt instead)
+    # cloud published (a front end behind the sensor once held 8), in the shutdown timeout for the
+    # mesh (a loaded machine's estimate went past the 15 s default, and the node rightly saved
+    # map.pt instead)
     settings = {**SMALL_SETTINGS, "node.output_dir": str(out_dir), "trainer.final_steps": 10**6,
                 "node.base_frame": "base_link", "node.base_to_sensor": mount, "node.path_spacing": 0.0,
                 "node.max_in_flight": 32, "node.shutdown_timeout": 60.0}
