@@ -95,6 +95,11 @@ class FeatureOctree(nn.Module):
         leaf_ijk, _ = self._cell(points.detach().to(self.device_, torch.float32), 0)
         return morton.encode(leaf_ijk)
 
+    def _lattice_codes(self, leaf_ijk: torch.Tensor, level: int) -> torch.Tensor:
+        """(M*K,) Morton codes of the level-``level`` lattice points that leaves ``leaf_ijk`` (M,3)
+        draw on, K per leaf in ``lattice_offsets`` order."""
+        return morton.encode(((leaf_ijk >> level)[:, None, :] + self.offsets).reshape(-1, 3))
+
     # ------------------------------------------------------------------ allocation
     def allocate(self, points: torch.Tensor) -> None:
         """Allocate every node (at every level) containing one of ``points`` (N,3)."""
@@ -115,7 +120,7 @@ class FeatureOctree(nn.Module):
         # an allocated leaf has its nodes and their corners at every level: only new leaves add any
         leaf_ijk = morton.decode(new_leaves)
         for level in range(self.levels):
-            corner_codes = morton.encode(((leaf_ijk >> level)[:, None, :] + self.offsets).reshape(-1, 3))
+            corner_codes = self._lattice_codes(leaf_ijk, level)
             table = self.corners[level]
             rows, found = table.find(corner_codes)
             new = morton.unique(corner_codes[~found])
@@ -286,8 +291,8 @@ class FeatureOctree(nn.Module):
             feats = state["features"][level].to(tree.device_)
             tree.features[level] = nn.Parameter(feats.clone())
             tree.counts[level] = feats.shape[0]
-            codes = morton.encode(((leaf_ijk >> level)[:, None, :] + tree.offsets).reshape(-1, 3))
-            tree._leaf_rows[:, level] = tree.corners[level].find(codes)[0].view(m, tree.stencil_size).to(torch.int32)
+            rows = tree.corners[level].find(tree._lattice_codes(leaf_ijk, level))[0]
+            tree._leaf_rows[:, level] = rows.view(m, tree.stencil_size).to(torch.int32)
         return tree
 
     # ------------------------------------------------------------------ parts of the map

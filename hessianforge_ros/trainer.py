@@ -203,12 +203,12 @@ class Trainer:
 
         n, nh = order.numel(), xh.shape[0]
         gathered, feats, feats_h = [], [], []
+        k = octree.stencil_size
         for level in range(octree.levels):
             rows = torch.cat([lookup.rows[:, level].reshape(-1), lookup_h.rows[:, level].reshape(-1)])
             g = RowAdam.gather(octree.features[level], rows)
             # two gathers, not one split: the data and Hessian graphs stay apart for their
             # separate backward passes
-            k = octree.stencil_size
             feats.append(g.values[g.inverse[: n * k]].view(n, k, octree.dim))
             feats_h.append(g.values[g.inverse[n * k:]].view(nh, k, octree.dim))
             gathered.append(g)
