@@ -123,3 +123,23 @@ def test_the_hessian_gain_counts_only_beyond_the_seed_spread():
         {"clear": True, "small": False, "mixed": False, "one": False}
     assert summary["clear"]["mean_gain"] == pytest.approx(0.0010)
     assert summary["clear"]["chamfer_differences"] == pytest.approx([-0.0010] * 3)
+
+
+def test_label_check_reads_the_true_cosine_off_the_exact_mesh_and_the_overstatement():
+    """bench_normals: rays from 1.73 m up to a flat ground get |cos| = height / range from the
+    mesh; estimates of twice that, and of 1 (no normal), are read as 2x and range / height."""
+    import trimesh
+    from bench_normals import summary_rows, true_cosines
+    ground = trimesh.creation.box(bounds=[[-30.0, -30.0, -1.0], [30.0, 30.0, 0.0]])
+    r = np.linspace(5.0, 25.0, 200)
+    hits = np.stack([r, np.zeros_like(r), np.zeros_like(r)], axis=1)
+    origins = np.tile([0.0, 0.0, 1.73], (len(r), 1))
+    truth = true_cosines(ground, hits, origins)
+    np.testing.assert_allclose(truth, 1.73 / np.hypot(r, 1.73), rtol=1e-6)
+    estimated = np.where(np.arange(len(r)) % 2 == 0, 2.0 * truth, 1.0)
+    rows = summary_rows(r, np.zeros(len(r), dtype=int), ["ground"], estimated, truth)
+    assert [row["range_m"] for row in rows] == [[0, 10], [10, 20], [20, 30]]
+    for row in rows:
+        assert row["no_normal_pct"] == pytest.approx(50.0, abs=3.0)
+        assert row["over_p50"] >= 2.0 and row["over_p90"] > 5.0
+        assert row["over_2x_pct"] == pytest.approx(50.0, abs=3.0)
