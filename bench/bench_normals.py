@@ -48,7 +48,7 @@ GT_SPACING = 0.04  # m between the points sampled on the exact mesh
 def drawn_cosines(sim: Path, frames: int, cfg, seed: int = 0):
     """(hits (R,3), sensor positions (R,3), estimated |cos| (R,)) of the rays drawn from each scan."""
     sc = cfg.sampling
-    normals = ScanNormals(sc.normal_neighbors, sc.min_incidence_cos, sc.normal_map_voxel, sc.max_range)
+    normals = ScanNormals.from_config(sc)
     rng = np.random.default_rng(seed)
     seq = KittiSequence(sim)
     hits, origins, cosines = [], [], []

@@ -98,8 +98,7 @@ class Ingestor:
         self.rng = np.random.default_rng(cfg.trainer.seed)
         self.strata = (FreshStrata(sc.ray_stratum, 2.0 * sc.max_range)
                        if sc.fresh_first and sc.ray_stratum > 0 else None)
-        self.normals = (ScanNormals(sc.normal_neighbors, sc.min_incidence_cos, sc.normal_map_voxel,
-                                    sc.max_range) if sc.labels == "plane" else None)
+        self.normals = ScanNormals.from_config(sc) if sc.labels == "plane" else None
 
     # ------------------------------------------------------------------ the scan alone
     def prepare(self, points_world: np.ndarray, origin: np.ndarray, share: float = 1.0) -> ScanUpdate:

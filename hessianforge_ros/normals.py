@@ -285,6 +285,12 @@ class ScanNormals:
         self._support_age = 0
         self.estimated = 0  # rays whose normal was estimated in the last call (the rest reused one)
 
+    @classmethod
+    def from_config(cls, sc) -> "ScanNormals":
+        """The estimator training uses, from a ``SamplingConfig``: its neighbours and cosine floor,
+        and a hit map of ``normal_map_voxel`` kept within ``max_range`` of the sensor."""
+        return cls(sc.normal_neighbors, sc.min_incidence_cos, sc.normal_map_voxel, sc.max_range)
+
     def cosines(self, query: np.ndarray, origin: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         """(R,) |cos| in [floor, 1] of the rays from ``origin`` (3,) to the hits ``query`` (R,3) m;
         neighbours come from ``cloud`` (C,3) m, the scan's valid hits (finite, in range), which
