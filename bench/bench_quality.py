@@ -58,7 +58,7 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder")
     p.add_argument("--scene", choices=["street", "square", "hills"], default="street",
                    help="the simulated scene (simulate --scene)")
-    p.add_argument("--frames", type=int, default=100, help="scans of the simulated street")
+    p.add_argument("--frames", type=int, default=100, help="scans of the simulated scene")
     p.add_argument("--seed", type=int, default=0, help="street and noise seed")
     p.add_argument("--noise", type=float, default=0.02, help="range noise std (m)")
     p.add_argument("--beams", type=int, default=64, help="LiDAR beams")

@@ -109,8 +109,9 @@ def markdown(args, resolution: float, region, ecfg, text: str, notes: list[str],
     (``notes``, one Markdown item each), the per-surface table; ``resolution`` (m) is the mesher's,
     ``seconds`` the simulation's, the evaluation's and the whole run's."""
     sim_s, eval_s, total_s = seconds
-    lines = ["# Reconstruction quality on a simulated street", "",
-             f"Street seed {args.seed}, {args.frames} scans ({args.beams} beams x {args.columns} columns), "
+    scene = {"street": "street", "square": "square", "hills": "hilly road"}[args.scene]
+    lines = [f"# Reconstruction quality on a simulated {scene}", "",
+             f"{scene.capitalize()}, seed {args.seed}, {args.frames} scans ({args.beams} beams x {args.columns} columns), "
              f"{100 * args.noise:.0f} cm range noise, ground-truth poses, params `{args.params}`"
              + (", `--cpu-small`" if args.cpu_small else "")
              + "".join(f", `--set {item}`" for item in args.set)
