@@ -123,6 +123,14 @@ def test_common_region_compares_methods_on_shared_surface():
         metrics.evaluate_mesh(full, square(), FINE, region=empty)
 
 
+def test_common_region_answers_the_same_in_batches():
+    region = metrics.common_region([metrics.sample_mesh(square(x_range=(-1.0, -0.1)), 20_000, seed=5)])
+    points = np.random.default_rng(6).uniform(-1.2, 1.2, (5_000, 3)) * [1.0, 1.0, 0.1]
+    whole = region.contains(points, batch=len(points))
+    assert 0 < whole.sum() < len(points)
+    assert region.contains(points, batch=7).tolist() == whole.tolist()
+
+
 def test_common_region_holds_a_surface_on_a_voxel_face():
     # The GT plane z = 0 lies on a face of the region's voxel grid; one method predicts it 1 cm
     # below (voxel layer -1 only), the other 1 cm above (layer 0 only). Strict voxel membership

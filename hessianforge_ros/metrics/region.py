@@ -84,15 +84,20 @@ class VoxelRegion:
         if not 0 <= self.margin < self.voxel / 2:
             raise ValueError(f"margin must be in [0, voxel / 2), got {self.margin} for voxel {self.voxel}")
 
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """``(N,)`` bool: which of the ``(N, 3)`` points (m) lie within ``margin`` of an occupied voxel."""
+    def contains(self, points: np.ndarray, batch: int = 1_000_000) -> np.ndarray:
+        """``(N,)`` bool: which of the ``(N, 3)`` points (m) lie within ``margin`` of an occupied voxel
+        (``batch`` points at a time, so the temporaries stay at ~100 MB per million points)."""
+        points = np.asarray(points).reshape(-1, 3)
+        if len(points) > batch:
+            return np.concatenate([self.contains(points[i:i + batch], batch)
+                                   for i in range(0, len(points), batch)])
         index, keys = _voxels_near(points, self.voxel, self.margin)
         ok = self.layout.contains(keys)
         hit = np.zeros(len(keys), dtype=bool)
         query = self.layout.pack(keys[ok])
         at = np.minimum(np.searchsorted(self.codes, query), max(len(self.codes) - 1, 0))
         hit[ok] = self.codes[at] == query if len(self.codes) else False
-        mask = np.zeros(len(np.asarray(points).reshape(-1, 3)), dtype=bool)
+        mask = np.zeros(len(points), dtype=bool)
         mask[index[hit]] = True
         return mask
 
