@@ -170,6 +170,9 @@ class MesherConfig:
     free_side_depth: float = _f(1.0, "a cell's triangles are kept only when one of its corners on the free "
                                 "side (u > 0) lies in a leaf that the last this-many metres (m) of some "
                                 "ray crossed before its hit (0: off)", min=0.0)
+    hit_distance: float = _f(0.2, "a triangle is kept only when each of its vertices lies within this "
+                             "distance (m) of the centre of a quarter-leaf cell that held a hit (0: off)",
+                             min=0.0)
     local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
                              min_exclusive=True)
 

@@ -7,6 +7,8 @@ replay buffer under the training lock, in milliseconds:
 * allocation: the leaves within +-2 sigma of every hit along its ray, and around every hit one
   mesher grid step along each axis (a marching-cubes cell across a leaf face needs the leaf
   beyond; along a grazing ray the band hardly leaves the surface);
+* hit cells: the quarter-leaf cells of each leaf that hold a hit (``octree.hit_bits``), for the
+  mesher's rule that keeps surface only near measured points;
 * seen-free marks: the leaves the last ``mesher.free_side_depth`` metres of every ray cross;
 * normals: the incidence cosine of each ray drawn for training (``normals.ScanNormals``);
 * samples: surface and free-space samples along the drawn rays (``sampling``), counted in their
@@ -34,6 +36,7 @@ import numpy as np
 
 from .config import MapperConfig
 from .normals import ScanNormals
+from .octree import hit_bits
 from .raycast import first_per_cube, moved_keys, ray_cells
 from .voxels import CellKeys, column_bounds
 from .sampling import FreshStrata, Samples, pick_rays, sample_rays, valid_rays
@@ -47,6 +50,8 @@ class ScanUpdate:
     samples: Samples
     hits: int  # valid hits ingested
     rays: int  # rays drawn for training
+    hit_leaves: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) Morton codes
+    hit_words: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) their hit cells
     share: float = 1.0  # of the scan's rays ingested (below 1: thinned)
     origin: np.ndarray | None = None  # (3,) the sensor's position (m)
     seconds: dict[str, float] = field(default_factory=dict)
@@ -115,6 +120,7 @@ class Ingestor:
         traced = hits[first_per_cube(hits, 0.25 * self.leaf)]
         clock.tick("select")
         leaves, seen = scan_leaves(traced, origin, self.leaf, sc.surface_sigma, self.depth, self.margin)
+        hit_leaves, hit_words = (t.numpy() for t in hit_bits(traced, self.leaf))
         clock.tick("leaves")
         wanted = sc.rays_per_scan
         if sc.ray_stratum > 0:  # one hit per cube drawn first: rays spread over the surface seen
@@ -128,7 +134,8 @@ class Ingestor:
         clock.tick("normals")
         samples = sample_rays(drawn, origin, sc, self.rng, incidence)
         clock.tick("samples")
-        return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), share, origin, clock.seconds)
+        return ScanUpdate(leaves, seen, samples, len(hits), len(drawn), hit_leaves, hit_words, share, origin,
+                          clock.seconds)
 
     def memory_bytes(self) -> int:
         """Bytes of the hit map (points, keys, normal estimates), its KD-tree's points and the

@@ -110,9 +110,9 @@ class Mapper:
         return self.front.prepare(world_points, origin, share)
 
     def apply(self, update: ScanUpdate) -> int:
-        """The second half of ``ingest``: allocate the update's leaves, mark those seen free, count
-        the surface samples in their leaves and queue the samples inside the map for training
-        (under the lock). Returns the samples that joined the replay buffer."""
+        """The second half of ``ingest``: allocate the update's leaves, mark their hit cells and
+        the leaves seen free, count the surface samples in their leaves and queue the samples
+        inside the map for training (under the lock). Returns the samples that joined the replay buffer."""
         octree = self.trainer.field.octree
         device = octree.device_
         seconds = update.seconds
@@ -121,6 +121,7 @@ class Mapper:
             self.submaps.follow(self.trainer, update)
             t0 = time.perf_counter()
             octree.allocate_leaves(torch.from_numpy(update.leaves).to(device), unique=True)
+            octree.add_hits(torch.from_numpy(update.hit_leaves), torch.from_numpy(update.hit_words))
             t1 = time.perf_counter()
             octree.add_seen_leaves(torch.from_numpy(update.seen).to(device), unique=True)
             t2 = time.perf_counter()

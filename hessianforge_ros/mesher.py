@@ -10,7 +10,10 @@ the mapped region take the field's value from the allocated side (the field is c
 faces). No surface is invented in unknown or unfitted space, nor behind observed surfaces: a cell
 also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``free_side_depth``
 metres of some ray crossed before its hit (deep behind a surface, where only behind-surface samples
-reach, the field may turn positive again and would give a second, inverted surface).
+reach, the field may turn positive again and would give a second, inverted surface). Last, a
+triangle is kept only near measured points: each of its vertices within ``hit_distance`` of a
+quarter-leaf cell that held a hit (``octree.hit_cells``). Far out a ring of hits fits leaves
+metres wide on either side of it, and there the field is least constrained.
 
 ``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the node's
 cheap path: its cost grows with the box, not with the map), ``full_mesh`` re-meshes everything (the
@@ -23,6 +26,7 @@ import time
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from .config import MesherConfig
@@ -205,11 +209,28 @@ class Mesher:
             sdf = sdf.reshape(shape)
             for b, values, need, cand, free in zip(group, sdf, needed, candidate, seen & (sdf > 0)):
                 mesh = self._mesh_block(b, values, need, cand, free)
+                if mesh is not None and self.cfg.hit_distance > 0:
+                    mesh = self._near_hits(field, b, *mesh)
                 if mesh is not None:
                     out[tuple(int(v) for v in b)] = mesh
             if progress is not None:
                 progress(g + len(group), len(blocks))
         return out
+
+    def _near_hits(self, field: NeuralSDF, block, verts: np.ndarray, faces: np.ndarray):
+        """A block's mesh (V,3) m, (F,3) without the triangles that have a vertex farther than
+        ``hit_distance`` from every hit cell's centre; None when none is left."""
+        d = self.cfg.hit_distance
+        lo = np.asarray(block, dtype=np.float64) * self.block_size
+        centres = field.octree.hit_cells(lo - d, lo + self.block_size + d).numpy()
+        if len(centres) == 0:
+            return None
+        near = np.isfinite(cKDTree(centres).query(verts, k=1, distance_upper_bound=d)[0])
+        faces = faces[near[faces].all(axis=1)]
+        if faces.shape[0] == 0:
+            return None
+        used, faces = np.unique(faces, return_inverse=True)
+        return verts[used], faces.reshape(-1, 3)
 
     def _mesh_block(self, block, values: np.ndarray, needed: np.ndarray, candidate: np.ndarray,
                     free: np.ndarray):

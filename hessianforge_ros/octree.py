@@ -16,7 +16,9 @@ an id (allocation order) and, under that id, the feature rows of its nodes' corn
 so that a query is one ``searchsorted`` over the leaves and one gather. Each leaf also counts the
 training samples that fell in it (its *support*): leaves are allocated wherever a scan measured
 surface, but the field is only fitted where samples were drawn, and the mesher uses the count to
-keep surface where there was data. A second set of leaf codes, not tied to allocation, holds every
+keep surface where there was data. Each leaf also marks which of its 4 x 4 x 4 quarter-leaf cells
+held a hit (*hit cells*, one 64-bit word per leaf): the mesher keeps surface only near measured
+points. A second set of leaf codes, not tied to allocation, holds every
 leaf that the last stretch of some ray crossed before its hit (*seen free*): the mesher keeps a zero
 crossing only where its free side was seen.
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -35,6 +38,32 @@ from .sorted_keys import SortedKeys, grow
 from .config import OctreeConfig
 from .interpolation import corner_weights, lattice_offsets
 from .jets import Jet
+
+def hit_bits(points, leaf: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hit cells of ``points`` (N,3) m for leaves of edge ``leaf`` m: (sorted distinct leaf Morton
+    codes (M,) int64, their words (M,) int64 with bit 16x + 4y + z set for each quarter-leaf cell
+    (x, y, z) in 0..3 that holds a point)."""
+    g = np.asarray(points, dtype=np.float64).reshape(-1, 3) / leaf
+    g = g[np.isfinite(g).all(axis=1)]
+    ijk = np.floor(g).astype(np.int64)
+    sub = np.clip(np.floor((g - ijk) * 4.0).astype(np.int64), 0, 3)
+    codes = morton.encode_array(ijk)
+    bits = np.left_shift(np.int64(1), sub[:, 0] * 16 + sub[:, 1] * 4 + sub[:, 2])
+    order = np.argsort(codes, kind="stable")
+    codes, bits = codes[order], bits[order]
+    if codes.size == 0:
+        return torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.int64)
+    starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
+    return torch.from_numpy(codes[starts]), torch.from_numpy(np.bitwise_or.reduceat(bits, starts))
+
+
+def leaves_in_box(lo, hi, leaf: float) -> torch.Tensor:
+    """(K,3) int64 coordinates of every leaf (edge ``leaf`` m) overlapping the box [lo, hi] (3,) m."""
+    a = torch.floor(torch.as_tensor(lo, dtype=torch.float64) / leaf).to(torch.int64)
+    b = torch.floor(torch.as_tensor(hi, dtype=torch.float64) / leaf).to(torch.int64)
+    axes = [torch.arange(int(a[i]), int(b[i]) + 1) for i in range(3)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
 
 @dataclass
 class Lookup:
@@ -67,6 +96,7 @@ class FeatureOctree(nn.Module):
         self.seen = SortedKeys(self.device_)  # leaves seen free, allocated or not (values unused)
         # per leaf id, doubling capacity: training samples counted, corner rows (L,K) at each level
         self._support = torch.zeros(0, dtype=torch.int64, device=self.device_)
+        self._hits = torch.zeros(0, dtype=torch.int64, device=self.device_)  # bit 16x+4y+z: cell (x,y,z) hit
         self._leaf_rows = torch.zeros(0, self.levels, self.stencil_size, dtype=torch.int32, device=self.device_)
         self.counts = [0] * self.levels
         # Feature rows grow by doubling; rows at and beyond counts[n] are unused and never get gradients.
@@ -116,6 +146,7 @@ class FeatureOctree(nn.Module):
         first_id = len(self.leaves)
         self.leaves.insert(new_leaves, torch.arange(first_id, first_id + m, device=self.device_))
         self._support = grow(self._support, first_id + m)
+        self._hits = grow(self._hits, first_id + m)
         self._leaf_rows = grow(self._leaf_rows, first_id + m)
         # an allocated leaf has its nodes and their corners at every level: only new leaves add any
         leaf_ijk = morton.decode(new_leaves)
@@ -145,6 +176,30 @@ class FeatureOctree(nn.Module):
         take = found if counted is None else found & counted
         self._support.index_add_(0, ids[take], torch.ones_like(ids[take]))
         return found
+
+    def add_hits(self, codes: torch.Tensor, bits: torch.Tensor) -> None:
+        """Mark hit cells: leaves of distinct Morton ``codes`` (M,) OR their words with ``bits``
+        (M,) int64 (``hit_bits``); leaves not allocated are ignored."""
+        ids, found = self.leaves.find(codes.to(self.device_))
+        self._hits[ids[found]] |= bits.to(self.device_)[found]
+
+    def mark_hits(self, points: torch.Tensor) -> None:
+        """Mark the hit cells of ``points`` (N,3) m (see :func:`hit_bits`)."""
+        self.add_hits(*hit_bits(points.detach().cpu().numpy(), self.leaf_size))
+
+    def hit_cells(self, lo, hi) -> torch.Tensor:
+        """(P,3) float64 centres (m) of the hit cells of the allocated leaves overlapping the box
+        [lo, hi] (3,) m."""
+        return self.hit_cells_at(leaves_in_box(lo, hi, self.leaf_size))
+
+    def hit_cells_at(self, ijk: torch.Tensor) -> torch.Tensor:
+        """(P,3) float64 centres (m) of the hit cells of those of the leaves ``ijk`` (K,3) int64
+        that are allocated."""
+        ids, found = self.leaves.find(morton.encode(ijk).to(self.device_))
+        words, ijk = self._hits[ids[found]].cpu(), ijk[found.cpu()]
+        leaf, bit = torch.nonzero((words[:, None] >> torch.arange(64)) & 1, as_tuple=True)
+        sub = torch.stack([bit // 16, (bit // 4) % 4, bit % 4], -1)
+        return (ijk[leaf].double() + (sub.double() + 0.5) / 4.0) * self.leaf_size
 
     def add_seen(self, points: torch.Tensor) -> None:
         """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free."""
@@ -253,7 +308,7 @@ class FeatureOctree(nn.Module):
     def memory_bytes(self) -> int:
         """Bytes held: feature matrices (with their spare capacity), hash tables and per-leaf arrays."""
         total = self.leaves.nbytes() + self.seen.nbytes() + sum(t.nbytes() for t in self.corners)
-        total += self._support.numel() * 8 + self._leaf_rows.numel() * 4
+        total += (self._support.numel() + self._hits.numel()) * 8 + self._leaf_rows.numel() * 4
         return total + sum(p.numel() * p.element_size() for p in self.features)
 
     def state(self) -> dict:
@@ -263,6 +318,7 @@ class FeatureOctree(nn.Module):
             "cfg": self.cfg.__dict__.copy(),
             "leaves": self.leaves.keys.clone(),
             "leaf_support": self._support[ids].clone(),
+            "leaf_hits": self._hits[ids].clone(),
             "seen_leaves": self.seen.keys.clone(),
             "corner_keys": [t.keys.clone() for t in self.corners],
             "corner_rows": [t.values.clone() for t in self.corners],
@@ -278,6 +334,9 @@ class FeatureOctree(nn.Module):
         # maps saved before leaves counted their samples were allocated from samples only
         support = state.get("leaf_support")
         tree._support = support.to(tree.device_).clone() if support is not None else torch.ones_like(keys)
+        # maps saved before leaves marked their hit cells: every cell counts as hit (mesh as before)
+        hits = state.get("leaf_hits")
+        tree._hits = hits.to(tree.device_).clone() if hits is not None else torch.full_like(keys, -1)
         # in maps saved before leaves were marked seen free, every allocated leaf counts as seen:
         # the mesher's free-side rule then keeps the surface it kept before
         seen = state.get("seen_leaves", state["leaves"])
@@ -303,7 +362,7 @@ class FeatureOctree(nn.Module):
         codes, order = torch.sort(self.leaves.keys[self._id_positions(ids)])
         ids = ids[order] if ids.numel() else ids
         out = {"cfg": self.cfg.__dict__.copy(), "leaves": codes, "leaf_support": self._support[ids].clone(),
-               "seen_leaves": seen.clone(), "corner_keys": [], "corner_rows": [], "features": []}
+               "leaf_hits": self._hits[ids].clone(), "seen_leaves": seen.clone(), "corner_keys": [], "corner_rows": [], "features": []}
         sources = []
         for level, table in enumerate(self.corners):
             rows = morton.unique(self._leaf_rows[ids, level].reshape(-1).long())
@@ -346,6 +405,7 @@ class FeatureOctree(nn.Module):
         self.leaves.replace(keys[stays], new_id[values[stays]])
         kept_ids = torch.nonzero(~gone).squeeze(1)
         self._support = self._support[kept_ids].clone()
+        self._hits = self._hits[kept_ids].clone()
         leaf_rows = self._leaf_rows[kept_ids].long()
         kept_rows = []
         for level, table in enumerate(self.corners):
@@ -370,11 +430,16 @@ class FeatureOctree(nn.Module):
     def merge(self, part: dict) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Take back a part (``part_state``): its leaves allocated, their support added, its
         seen-free codes marked; corners this octree lacked get the part's features, those it
-        has keep theirs. Returns per level (rows here, rows of the part) of the corners set."""
+        has keep theirs (hit cells are joined). Returns per level (rows here, rows of the part) of the corners set."""
         keys = part["leaves"].to(self.device_)
         lacked = [~table.find(k.to(self.device_))[1] for table, k in zip(self.corners, part["corner_keys"])]
         self.allocate_leaves(keys, unique=True)
-        self._support.index_add_(0, self.leaves.find(keys)[0], part["leaf_support"].to(self.device_))
+        ids = self.leaves.find(keys)[0]
+        self._support.index_add_(0, ids, part["leaf_support"].to(self.device_))
+        if "leaf_hits" in part:
+            self._hits[ids] |= part["leaf_hits"].to(self.device_)
+        else:  # a part saved before leaves marked their hit cells
+            self._hits[ids] = -1
         self.add_seen_leaves(part["seen_leaves"].to(self.device_), unique=True)
         out = []
         with torch.no_grad():
@@ -409,6 +474,7 @@ class FeatureOctree(nn.Module):
             dst.replace(src.keys.clone(), src.values.clone())
         n = len(self.leaves)
         twin._support = self._support[:n].clone()
+        twin._hits = self._hits[:n].clone()
         twin._leaf_rows = self._leaf_rows[:n].clone()
         twin.counts = list(self.counts)
         for level, (p, count) in enumerate(zip(self.features, self.counts)):

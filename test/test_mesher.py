@@ -53,9 +53,10 @@ def mesher_config(**overrides):
 
 
 def fill(field, points, seen=None):
-    """Allocate leaves over ``points`` and count them as training samples, as the trainer does, and
-    mark the leaves of ``seen`` (default: ``points``) seen free."""
+    """Allocate leaves over ``points``, mark them as hits and count them as training samples, as
+    ingestion and the trainer do, and mark the leaves of ``seen`` (default: ``points``) seen free."""
     field.octree.allocate(points)
+    field.octree.mark_hits(points)
     field.octree.add_support(points)
     field.octree.add_seen(points if seen is None else seen)
 
@@ -257,6 +258,7 @@ def test_allocated_leaves_without_training_samples_are_not_meshed():
     for z in (-0.5 * w, 0.5 * w):
         layer = torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32))
         field.octree.allocate(layer)  # the whole sheet
+        field.octree.mark_hits(layer)
         field.octree.add_support(layer[torch.from_numpy(fitted)])  # samples only at x < 0
         field.octree.add_seen(layer)
     mesh = Mesher(cfg.mesher).full_mesh(field)
@@ -264,6 +266,30 @@ def test_allocated_leaves_without_training_samples_are_not_meshed():
     assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
     assert v[:, 0].max() <= 1e-6  # the last fitted leaves end at x = 0
     everything = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "min_leaf_samples": 0})).full_mesh(field)
+    assert everything.vertices[:, 0].max() > 2.5
+
+
+def test_surface_far_from_every_hit_is_not_meshed():
+    """A fitted sheet whose hits lie at x < 0 only (leaves beyond come from the band, as far out
+    around a ring of hits): its surface stops ``hit_distance`` past the last hit cell's centre."""
+    cfg = mesher_config()
+    field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
+    w = field.octree.leaf_size
+    u = (np.arange(-15, 15) + 0.5) * w
+    x, y = np.meshgrid(u, u, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel()], -1)
+    for z in (-0.5 * w, 0.5 * w):
+        fill(field, torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32)))
+    field.octree._hits.zero_()
+    hits = np.c_[pts[pts[:, 0] < 0] + 0.013, np.full((pts[:, 0] < 0).sum(), 0.011)]  # off cell faces
+    field.octree.mark_hits(torch.from_numpy(hits.astype(np.float32)))
+    last = (np.floor(hits[:, 0].max() / (w / 4)) + 0.5) * (w / 4)  # the last hit cell's centre along x
+    for d in (0.15, 0.3):
+        mesh = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": d})).full_mesh(field)
+        v = mesh.vertices
+        assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
+        assert last + d - RES < v[:, 0].max() <= last + d
+    everything = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": 0.0})).full_mesh(field)
     assert everything.vertices[:, 0].max() > 2.5
 
 

@@ -141,6 +141,34 @@ def test_leaves_seen_free_are_kept_apart_from_allocation_and_in_state():
     assert FeatureOctree.from_state(old_map).seen_free(pts).tolist() == [True, True, False, True]
 
 
+def test_leaves_mark_their_hit_cells_and_keep_them_in_state_parts_and_copies():
+    tree = FeatureOctree(OctreeConfig(leaf_size=0.4, levels=2, feature_dim=2))
+    hits = torch.tensor([[0.05, 0.05, 0.05], [0.06, 0.04, 0.09], [0.35, 0.15, 0.25], [1.0, 0.12, 0.12],
+                         [5.0, 5.0, 5.0]])
+    tree.allocate(hits[:4])
+    tree.mark_hits(hits)  # the last hit has no leaf: ignored
+    tree.mark_hits(hits[:1])  # marking twice changes nothing
+    cells = [[0.05, 0.05, 0.05], [0.35, 0.15, 0.25], [1.05, 0.15, 0.15]]  # quarter-leaf cell centres
+    box = ([-1.0] * 3, [6.0] * 3)
+
+    def centres(octree, lo=box[0], hi=box[1]):
+        return sorted(np.round(octree.hit_cells(lo, hi).numpy(), 6).tolist())
+
+    assert centres(tree) == sorted(cells)
+    assert centres(tree, [0.0] * 3, [0.3] * 3) == sorted(cells[:2])  # leaves in the box
+    assert centres(FeatureOctree.from_state(tree.state())) == sorted(cells)
+    assert centres(tree.copy()) == sorted(cells)
+    ids, _ = tree.leaves.find(tree.leaf_codes(hits[3:4]))
+    part, _ = tree.part_state(ids, torch.zeros(0, dtype=torch.int64))
+    tree.drop(ids, torch.zeros(0, dtype=torch.int64))
+    assert centres(tree) == sorted(cells[:2])
+    tree.merge(part)
+    assert centres(tree) == sorted(cells)
+    old_map = tree.state()
+    del old_map["leaf_hits"]  # a map saved before leaves marked hits: every cell counts as hit
+    assert len(FeatureOctree.from_state(old_map).hit_cells(*box)) == 64 * 2
+
+
 @pytest.mark.parametrize("min_merge", [4, 1 << 16])
 def test_sorted_keys_match_a_dict_through_inserts_finds_and_merges(monkeypatch, min_merge):
     from hessianforge_ros import sorted_keys

@@ -60,6 +60,8 @@ def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(t
     before = corner_state(mapper)
     leaves, seen = octree.leaves.keys.clone(), octree.seen.keys.clone()
     support = octree.support(points)
+    hits = octree.hit_cells(points.min(0).values, points.max(0).values)
+    assert len(hits) > 100
     replay_before = len(tr.replay)
 
     sub.swap_out(tr, [key])
@@ -76,6 +78,7 @@ def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(t
     sub.swap_in(tr, key)
     assert torch.equal(octree.leaves.keys, leaves) and torch.equal(octree.seen.keys, seen)
     assert torch.equal(octree.support(points), support)
+    assert torch.equal(octree.hit_cells(points.min(0).values, points.max(0).values), hits)
     sdf, inside = mapper.trainer.field.query(points)
     assert torch.equal(inside, before_inside)
     assert torch.allclose(sdf[inside], before_sdf[inside])
