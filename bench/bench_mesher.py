@@ -103,6 +103,7 @@ def build_fields(kinds, n_scans, max_range, train_steps, device) -> dict:
             surface = samples.points[samples.kind == SURFACE]
             field.octree.allocate(surface)
             field.octree.add_support(surface)  # as training counts its samples
+            field.octree.mark_hits(torch.from_numpy(exact.astype(np.float32)))  # as ingestion marks hits
             _, seen = scan_leaves(exact, origin, cfg.octree.leaf_size, cfg.sampling.surface_sigma,
                                   cfg.mesher.free_side_depth, 0.0)
             field.octree.add_seen_leaves(torch.from_numpy(seen).to(device), unique=True)
