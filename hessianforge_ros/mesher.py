@@ -210,19 +210,24 @@ class Mesher:
             for b, values, need, cand, free in zip(group, sdf, needed, candidate, seen & (sdf > 0)):
                 mesh = self._mesh_block(b, values, need, cand, free)
                 if mesh is not None and self.cfg.hit_distance > 0:
-                    mesh = self._near_hits(field, b, *mesh)
+                    mesh = self._near_hits(field, *mesh)
                 if mesh is not None:
                     out[tuple(int(v) for v in b)] = mesh
             if progress is not None:
                 progress(g + len(group), len(blocks))
         return out
 
-    def _near_hits(self, field: NeuralSDF, block, verts: np.ndarray, faces: np.ndarray):
+    def _near_hits(self, field: NeuralSDF, verts: np.ndarray, faces: np.ndarray):
         """A block's mesh (V,3) m, (F,3) without the triangles that have a vertex farther than
-        ``hit_distance`` from every hit cell's centre; None when none is left."""
-        d = self.cfg.hit_distance
-        lo = np.asarray(block, dtype=np.float64) * self.block_size
-        centres = field.octree.hit_cells(lo - d, lo + self.block_size + d).numpy()
+        ``hit_distance`` from every hit cell's centre; None when none is left. The hit cells are
+        read from the leaves within that distance of some vertex (those around the vertices' own)."""
+        d, w = self.cfg.hit_distance, field.octree.leaf_size
+        r = int(np.ceil(d / w))
+        own = morton.decode_array(np.unique(morton.encode_array(np.floor(verts / w).astype(np.int64))))
+        steps = np.arange(-r, r + 1)
+        offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+        codes = np.unique(morton.encode_array((own[:, None, :] + offsets).reshape(-1, 3)))
+        centres = field.octree.hit_cells_at(torch.from_numpy(codes)).numpy()
         if len(centres) == 0:
             return None
         near = np.isfinite(cKDTree(centres).query(verts, k=1, distance_upper_bound=d)[0])

@@ -190,13 +190,14 @@ class FeatureOctree(nn.Module):
     def hit_cells(self, lo, hi) -> torch.Tensor:
         """(P,3) float64 centres (m) of the hit cells of the allocated leaves overlapping the box
         [lo, hi] (3,) m."""
-        return self.hit_cells_at(leaves_in_box(lo, hi, self.leaf_size))
+        return self.hit_cells_at(morton.encode(leaves_in_box(lo, hi, self.leaf_size)))
 
-    def hit_cells_at(self, ijk: torch.Tensor) -> torch.Tensor:
-        """(P,3) float64 centres (m) of the hit cells of those of the leaves ``ijk`` (K,3) int64
-        that are allocated."""
-        ids, found = self.leaves.find(morton.encode(ijk).to(self.device_))
-        words, ijk = self._hits[ids[found]].cpu(), ijk[found.cpu()]
+    def hit_cells_at(self, codes: torch.Tensor) -> torch.Tensor:
+        """(P,3) float64 centres (m) of the hit cells of those of the leaves of Morton ``codes``
+        (K,) that are allocated."""
+        ids, found = self.leaves.find(codes.to(self.device_))
+        words = self._hits[ids[found]].cpu()
+        ijk = morton.decode(codes.cpu()[found.cpu()])
         leaf, bit = torch.nonzero((words[:, None] >> torch.arange(64)) & 1, as_tuple=True)
         sub = torch.stack([bit // 16, (bit // 4) % 4, bit % 4], -1)
         return (ijk[leaf].double() + (sub.double() + 0.5) / 4.0) * self.leaf_size

@@ -35,7 +35,6 @@ import torch
 from . import atomic, morton
 from .config import MapperConfig
 from .field import NeuralSDF
-from .octree import leaves_in_box
 from .runtime import release_freed_memory
 
 CACHED_REGIONS = 8  # swapped regions a RegionalField holds loaded at once
@@ -246,7 +245,7 @@ class RegionalField:
     """A field (for :class:`mesher.Mesher`) over the resident map and swapped regions: each point
     is answered by the field of its region, swapped ones loaded on demand (``CACHED_REGIONS`` at
     a time). Offers what the mesher asks of a field: ``octree`` (itself: ``leaf_size``,
-    ``leaf_coord_parts``, ``leaf_state``, ``seen_free``, ``hit_cells``) and ``query``."""
+    ``leaf_coord_parts``, ``leaf_state``, ``seen_free``, ``hit_cells_at``) and ``query``."""
 
     def __init__(self, live: NeuralSDF, swapped: dict[int, Path], shift: int):
         self.live, self.swapped, self.shift = live, dict(swapped), shift
@@ -299,10 +298,9 @@ class RegionalField:
             seen[idx] = field.octree.seen_free(points[idx]).cpu()
         return seen
 
-    def hit_cells(self, lo, hi) -> torch.Tensor:
-        ijk = leaves_in_box(lo, hi, self.leaf_size)
-        parts = [field.octree.hit_cells_at(ijk[idx])
-                 for field, idx in self._by_region(((ijk.double() + 0.5) * self.leaf_size).float())]
+    def hit_cells_at(self, codes: torch.Tensor) -> torch.Tensor:
+        centres = ((morton.decode(codes).double() + 0.5) * self.leaf_size).float()
+        parts = [field.octree.hit_cells_at(codes[idx]) for field, idx in self._by_region(centres)]
         return torch.cat(parts) if parts else torch.zeros(0, 3, dtype=torch.float64)
 
     def query(self, points: torch.Tensor, chunk: int = 262144):
