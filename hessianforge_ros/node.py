@@ -56,7 +56,8 @@ the front end are ingested, up to ``trainer.final_steps`` steps over the whole m
 field (on every core; progress logged every ``node.status_period``; they end in time for the save,
 whose length is estimated by meshing a sample of the map), then (with ``node.save_on_shutdown``
 and something mapped) mesh.ply and poses.txt are written once and the process exits with status 0
-(map.pt instead of mesh.ply when the mesh would not fit the timeout: ``node.shutdown_save``). A second
+(map.pt instead of mesh.ply when the mesh would not fit the timeout, ``node.shutdown_save``, or
+when the field has no surface yet). A second
 signal cuts the final steps short; at any other time of the closing it is held back, so the save
 always happens (only SIGKILL stops it; files are written atomically: the old ones stay whole). Exit
 status 1 means a runtime failure (unreadable ``node.map_file``, the final save failed), 2 a bad

@@ -124,7 +124,8 @@ class MapFiles:
         ``node.shutdown_timeout`` (the final steps end in time for the save, whose length is
         estimated by meshing a sample of the map; ``node.shutdown_save``: the map file instead of
         the mesh when the mesh would not fit; a save longer than the whole timeout still runs to
-        its end). Returns the exit status (0, or 1 when the final save failed)."""
+        its end; the map file too when the field has no surface yet). Returns the exit status (0, or 1
+        when the final save failed)."""
         deadline = time.monotonic() + self.cfg.node.shutdown_timeout
         self._closing = True
         self.meshing.stop()  # waits for a meshing in progress
@@ -168,8 +169,14 @@ class MapFiles:
         for save in saves:  # each file on its own: one failing keeps the other
             try:
                 save()
-            except EmptyMesh as exc:  # too few scans for a surface: nothing to keep, no failure
-                self.get_logger().warning(f"final save: {exc}")
+            except EmptyMesh as exc:  # too little training for a surface: keep what was learned
+                self.get_logger().warning(f"final save: {exc}: saving the map instead "
+                                          f"(continue it with node.map_file:={self.output_dir / 'map.pt'})")
+                try:
+                    self.save_map()
+                except Exception as exc:
+                    failed += 1
+                    self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")
             except Exception as exc:
                 failed += 1
                 self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")
