@@ -39,6 +39,7 @@ from .config import OctreeConfig
 from .interpolation import corner_weights, lattice_offsets
 from .jets import Jet
 
+
 def hit_bits(points, leaf: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Hit cells of ``points`` (N,3) m for leaves of edge ``leaf`` m: (sorted distinct leaf Morton
     codes (M,) int64, their words (M,) int64 with bit 16x + 4y + z set for each quarter-leaf cell
@@ -363,7 +364,8 @@ class FeatureOctree(nn.Module):
         codes, order = torch.sort(self.leaves.keys[self._id_positions(ids)])
         ids = ids[order] if ids.numel() else ids
         out = {"cfg": self.cfg.__dict__.copy(), "leaves": codes, "leaf_support": self._support[ids].clone(),
-               "leaf_hits": self._hits[ids].clone(), "seen_leaves": seen.clone(), "corner_keys": [], "corner_rows": [], "features": []}
+               "leaf_hits": self._hits[ids].clone(), "seen_leaves": seen.clone(),
+               "corner_keys": [], "corner_rows": [], "features": []}
         sources = []
         for level, table in enumerate(self.corners):
             rows = morton.unique(self._leaf_rows[ids, level].reshape(-1).long())
