@@ -12,7 +12,7 @@ also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``f
 metres of some ray crossed before its hit (deep behind a surface, where only behind-surface samples
 reach, the field may turn positive again and would give a second, inverted surface). Last, a
 triangle is kept only near measured points: each of its vertices within ``hit_distance`` of a
-quarter-leaf cell that held a hit (``octree.hit_cells``). Far out a ring of hits fits leaves
+quarter-leaf cell that held a hit (``octree.hit_cells_at``). Far out a ring of hits fits leaves
 metres wide on either side of it, and there the field is least constrained.
 
 ``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the node's

@@ -47,13 +47,16 @@ class MapFiles:
         return path
 
     def save_map(self) -> tuple[Path, Path]:
+        return self._save_checkpoint(), self.save_poses()
+
+    def _save_checkpoint(self) -> Path:
         if not self.mapped():
             raise NothingMapped("nothing mapped yet (no scan has been ingested)")
         path = self.output_dir / "map.pt"
         with self._save_lock:
             self.mapper.save_checkpoint(path)
         self.get_logger().info(f"wrote {path}")
-        return path, self.save_poses()
+        return path
 
     def _answer(self, response, action):
         try:
@@ -161,7 +164,7 @@ class MapFiles:
                     f"left of node.shutdown_timeout: saving the map instead (about {map_s:.0f} s); "
                     f"mesh it with: mesh {self.output_dir / 'map.pt'} --out mesh.ply")
             self.final_steps(deadline - map_s, map_s)
-            saves = (lambda: self.save_map()[0], self.save_poses)
+            saves = (self._save_checkpoint, self.save_poses)
         else:
             self.final_steps(deadline - mesh_s, mesh_s)
             saves = (lambda: self.save_mesh(live=True), self.save_poses)  # training is over: no copy
@@ -173,7 +176,7 @@ class MapFiles:
                 self.get_logger().warning(f"final save: {exc}: saving the map instead "
                                           f"(continue it with node.map_file:={self.output_dir / 'map.pt'})")
                 try:
-                    self.save_map()
+                    self._save_checkpoint()  # poses.txt is the next save of the loop
                 except Exception as exc:
                     failed += 1
                     self.get_logger().error(f"final save failed: {type(exc).__name__}: {exc}")

@@ -58,14 +58,6 @@ def hit_bits(points, leaf: float) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(codes[starts]), torch.from_numpy(np.bitwise_or.reduceat(bits, starts))
 
 
-def leaves_in_box(lo, hi, leaf: float) -> torch.Tensor:
-    """(K,3) int64 coordinates of every leaf (edge ``leaf`` m) overlapping the box [lo, hi] (3,) m."""
-    a = torch.floor(torch.as_tensor(lo, dtype=torch.float64) / leaf).to(torch.int64)
-    b = torch.floor(torch.as_tensor(hi, dtype=torch.float64) / leaf).to(torch.int64)
-    axes = [torch.arange(int(a[i]), int(b[i]) + 1) for i in range(3)]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-
-
 @dataclass
 class Lookup:
     """Where query points (N,3) fall: ``rows`` (N,L,K) feature rows of their nodes' corners at
@@ -187,11 +179,6 @@ class FeatureOctree(nn.Module):
     def mark_hits(self, points: torch.Tensor) -> None:
         """Mark the hit cells of ``points`` (N,3) m (see :func:`hit_bits`)."""
         self.add_hits(*hit_bits(points.detach().cpu().numpy(), self.leaf_size))
-
-    def hit_cells(self, lo, hi) -> torch.Tensor:
-        """(P,3) float64 centres (m) of the hit cells of the allocated leaves overlapping the box
-        [lo, hi] (3,) m."""
-        return self.hit_cells_at(morton.encode(leaves_in_box(lo, hi, self.leaf_size)))
 
     def hit_cells_at(self, codes: torch.Tensor) -> torch.Tensor:
         """(P,3) float64 centres (m) of the hit cells of those of the leaves of Morton ``codes``

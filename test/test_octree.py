@@ -149,13 +149,12 @@ def test_leaves_mark_their_hit_cells_and_keep_them_in_state_parts_and_copies():
     tree.mark_hits(hits)  # the last hit has no leaf: ignored
     tree.mark_hits(hits[:1])  # marking twice changes nothing
     cells = [[0.05, 0.05, 0.05], [0.35, 0.15, 0.25], [1.05, 0.15, 0.15]]  # quarter-leaf cell centres
-    box = ([-1.0] * 3, [6.0] * 3)
-
-    def centres(octree, lo=box[0], hi=box[1]):
-        return sorted(np.round(octree.hit_cells(lo, hi).numpy(), 6).tolist())
+    def centres(octree, codes=None):
+        codes = octree.leaves.keys if codes is None else codes
+        return sorted(np.round(octree.hit_cells_at(codes).numpy(), 6).tolist())
 
     assert centres(tree) == sorted(cells)
-    assert centres(tree, [0.0] * 3, [0.3] * 3) == sorted(cells[:2])  # leaves in the box
+    assert centres(tree, tree.leaf_codes(hits[:1])) == sorted(cells[:2])  # the first leaf's
     assert centres(FeatureOctree.from_state(tree.state())) == sorted(cells)
     assert centres(tree.copy()) == sorted(cells)
     ids, _ = tree.leaves.find(tree.leaf_codes(hits[3:4]))
@@ -166,7 +165,7 @@ def test_leaves_mark_their_hit_cells_and_keep_them_in_state_parts_and_copies():
     assert centres(tree) == sorted(cells)
     old_map = tree.state()
     del old_map["leaf_hits"]  # a map saved before leaves marked hits: every cell counts as hit
-    assert len(FeatureOctree.from_state(old_map).hit_cells(*box)) == 64 * 2
+    assert len(centres(FeatureOctree.from_state(old_map))) == 64 * 2
 
 
 @pytest.mark.parametrize("min_merge", [4, 1 << 16])

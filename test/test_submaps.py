@@ -60,7 +60,7 @@ def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(t
     before = corner_state(mapper)
     leaves, seen = octree.leaves.keys.clone(), octree.seen.keys.clone()
     support = octree.support(points)
-    hits = octree.hit_cells(points.min(0).values, points.max(0).values)
+    hits = octree.hit_cells_at(octree.leaves.keys)
     assert len(hits) > 100
     replay_before = len(tr.replay)
 
@@ -78,7 +78,7 @@ def test_a_region_swapped_out_and_back_gives_the_same_field_moments_and_leaves(t
     sub.swap_in(tr, key)
     assert torch.equal(octree.leaves.keys, leaves) and torch.equal(octree.seen.keys, seen)
     assert torch.equal(octree.support(points), support)
-    assert torch.equal(octree.hit_cells(points.min(0).values, points.max(0).values), hits)
+    assert torch.equal(octree.hit_cells_at(octree.leaves.keys), hits)
     sdf, inside = mapper.trainer.field.query(points)
     assert torch.equal(inside, before_inside)
     assert torch.allclose(sdf[inside], before_sdf[inside])
