@@ -170,8 +170,9 @@ def main(argv=None) -> int:
     print(f"\ncommon region: {len(region.codes)} voxels of {region.voxel} m "
           f"(~{len(region.codes) * region.voxel**2:.0f} m^2 of surface)")
     ecfg = metrics.EvalConfig(threshold=0.1, samples=args.eval_samples, gt_samples=args.eval_samples)
-    gt_points = region_samples(gt, region, ecfg.down_sample, seed=ecfg.seed + 1)
-    print(f"ground truth: {len(gt_points)} points sampled inside the region", flush=True)
+    gt_points, hidden_pct = region_samples(gt, region, ecfg.down_sample, seed=ecfg.seed + 1)
+    print(f"ground truth: {len(gt_points)} points sampled inside the region ({hidden_pct:.1f} % of "
+          "them, inside the scene's solids, left out)", flush=True)
     gt_tree = cKDTree(gt_points)  # for the error figure, built once
     panels = []
     surfaces = surface_points(sim_dir)
@@ -220,8 +221,9 @@ def main(argv=None) -> int:
     settings = {"frames": args.frames, "seed": args.seed, "noise_m": args.noise, "beams": args.beams,
                 "columns": args.columns, **run_settings(args, cfg),
                 "cpu_small_overrides": CPU_SMALL if args.cpu_small else [], "eval": ecfg.to_dict(),
-                "common_region_voxel_m": region.voxel, "common_region_voxels": int(len(region.codes))}
-    md = markdown(args, cfg.mesher.resolution, region, ecfg, text, lines + skipped, surface_text,
+                "common_region_voxel_m": region.voxel, "common_region_voxels": int(len(region.codes)),
+                "gt_hidden_pct": hidden_pct}
+    md = markdown(args, cfg.mesher.resolution, region, hidden_pct, ecfg, text, lines + skipped, surface_text,
                   (sim_s, eval_s, total_s))
     result = {"settings": settings, "rows": [json_safe(r) for r in ordered],
               "comparisons": json_safe(comps),

@@ -270,6 +270,58 @@ def test_observed_part_keeps_the_ground_truth_near_hits():
         metrics.observed_part(square(), np.full((3, 3), np.nan))
 
 
+def _bottomless_box(lo, hi) -> trimesh.Trimesh:
+    box = trimesh.creation.box(bounds=[lo, hi])
+    return trimesh.Trimesh(box.vertices, box.faces[box.face_normals[:, 2] > -0.5], process=False)
+
+
+def test_inside_solids_finds_the_surface_that_other_parts_cover():
+    # a ground sheet (normals up); a car's body open at the bottom on it, a closed cabin on the
+    # body; two buildings touching along x = 5; a ball half sunk into the ground; a closed slab
+    # floating 2-3 m above the ground (a canopy: the ground under it is seen from the side)
+    ground = trimesh.creation.box(bounds=[[-10, -10, -1], [10, 10, 0]])
+    ground = trimesh.Trimesh(ground.vertices, ground.faces[ground.face_normals[:, 2] > 0.5], process=False)
+    body = _bottomless_box([0, 0, 0], [2, 4, 1])
+    cabin = trimesh.creation.box(bounds=[[0.2, 1, 1], [1.8, 3, 1.5]])
+    tall, low = _bottomless_box([3, 0, 0], [5, 2, 3]), _bottomless_box([5, 0, 0], [7, 2, 2])
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    ball.apply_translation([-5, -5, 0])
+    canopy = trimesh.creation.box(bounds=[[-8, 5, 2], [-6, 7, 3]])
+    mesh = trimesh.util.concatenate([ground, body, cabin, tall, low, ball, canopy])
+    points, faces = metrics.sample_surface(mesh, 200_000, seed=3)
+    assert np.array_equal(points, metrics.sample_mesh(mesh, 200_000, seed=3))
+    hidden = metrics.inside_solids(mesh, points, faces)
+    x, y, z = points.T
+    normal = mesh.face_normals[faces]
+
+    def within(lo, hi, margin=0.02):
+        return np.all((points > np.add(lo, margin)) & (points < np.subtract(hi, margin)), axis=1)
+
+    def all_hidden(selected):
+        assert selected.sum() > 100 and hidden[selected].all()
+
+    on_ground = (z == 0) & (normal[:, 2] > 0.99)
+    for under in (within([0, 0, -1], [2, 4, 1]), within([3, 0, -1], [7, 2, 1]), np.hypot(x + 5, y + 5) < 0.98):
+        all_hidden(on_ground & under)
+    free = on_ground & ~np.any([within([-0.04, -0.04, -1], [2.04, 4.04, 1]), within([2.96, -0.04, -1], [7.04, 2.04, 1]),
+                                np.hypot(x + 5, y + 5) < 1.02], axis=0)
+    assert free.sum() > 1000 and not hidden[free].any()
+    body_top = (np.abs(z - 1) < 1e-9) & (normal[:, 2] > 0.99)
+    all_hidden(body_top & within([0.2, 1, 0], [1.8, 3, 2]))
+    assert not hidden[body_top & ~within([0.18, 0.98, 0], [1.82, 3.02, 2], margin=0)].any()
+    shared = (np.abs(x - 5) < 1e-9) & (np.abs(normal[:, 0]) > 0.99)  # the walls at x = 5, both sides
+    all_hidden(shared & (z < 1.98))
+    assert not hidden[shared & (z > 2.02)].any()
+    on_ball = np.abs(np.hypot(np.hypot(x + 5, y + 5), z) - 1) < 0.02
+    all_hidden(on_ball & (z < -0.05))
+    assert not hidden[on_ball & (z > 0.05)].any()
+    below_canopy = on_ground & within([-8, 5, -1], [-6, 7, 1])
+    assert below_canopy.sum() > 100 and not hidden[below_canopy].any()
+    walls = (np.abs(normal[:, 2]) < 0.01) & (points[:, 0] < 2.5)  # the car's sides and the cabin's
+    assert not hidden[walls & (z > 0.02)].any()
+    assert len(metrics.inside_solids(mesh, points[:0], faces[:0])) == 0
+
+
 # ------------------------------------------------------------------------------- figures
 
 

@@ -103,10 +103,11 @@ def json_safe(value):
     return value
 
 
-def markdown(args, resolution: float, region, ecfg, text: str, notes: list[str], surface_text: str,
-             seconds: tuple[float, float, float]) -> str:
+def markdown(args, resolution: float, region, hidden_pct: float, ecfg, text: str, notes: list[str],
+             surface_text: str, seconds: tuple[float, float, float]) -> str:
     """quality.md: the run's settings and protocol in prose, the table, the verdicts and notes
     (``notes``, one Markdown item each), the per-surface table; ``resolution`` (m) is the mesher's,
+    ``hidden_pct`` the share of the region's ground truth left out as inside the scene's solids,
     ``seconds`` the simulation's, the evaluation's and the whole run's."""
     sim_s, eval_s, total_s = seconds
     scene = {"street": "street", "square": "square", "hills": "hilly road"}[args.scene]
@@ -117,7 +118,9 @@ def markdown(args, resolution: float, region, ecfg, text: str, notes: list[str],
              + "".join(f", `--set {item}`" for item in args.set)
              + (f", {args.steps} steps per scan" if args.steps is not None else "") + ".",
              "", "Metrics against the ground-truth mesh inside the region every prediction covers "
-             f"({len(region.codes)} voxels of {region.voxel} m); F-score threshold {ecfg.threshold} m. "
+             f"({len(region.codes)} voxels of {region.voxel} m), less the ground truth inside the scene's "
+             f"solids, which no ray reaches ({hidden_pct:.1f} % of it: the ground under cars and "
+             f"buildings, a car's body under its cabin); F-score threshold {ecfg.threshold} m. "
              "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
              "(lower is smoother). Time: wall time of the row; peak memory: peak resident memory of "
              "the row's own process" + (f" ({args.jobs} rows ran at once, sharing the CPU)" if args.jobs > 1 else "")

@@ -27,21 +27,27 @@ def crop_mesh(mesh: trimesh.Trimesh, region) -> trimesh.Trimesh:
 
 
 def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
-                   batch: int = 2_000_000) -> np.ndarray:
-    """Points sampled uniformly by area on the GT, kept inside ``region``.
+                   batch: int = 2_000_000) -> tuple[np.ndarray, float]:
+    """Points sampled uniformly by area on the GT, kept inside ``region`` where no solid of the
+    scene covers them (``metrics.inside_solids``: the ground under a car, a car's body under its
+    cabin), and the share (%) of the region's points so dropped.
 
     The density is 1.5 points per ``spacing``^2 (the metrics' down-sampling voxel), over the whole
     GT; sampling runs in batches so that only the points inside the region are held.
     """
     total = int(math.ceil(1.5 * gt.area / spacing**2))
-    kept, done, k = [], 0, 0
+    kept, done, k, inside, hidden = [], 0, 0, 0, 0
     while done < total:
         n = min(batch, total - done)
-        pts = metrics.sample_mesh(gt, n, seed=seed + 1000 * k)
-        kept.append(pts[region.contains(pts)])
+        pts, faces = metrics.sample_surface(gt, n, seed=seed + 1000 * k)
+        keep = region.contains(pts)
+        covered = metrics.inside_solids(gt, pts[keep], faces[keep])
+        kept.append(pts[keep][~covered])
+        inside += int(keep.sum())
+        hidden += int(covered.sum())
         done += n
         k += 1
-    return np.vstack(kept)
+    return np.vstack(kept), 100.0 * hidden / max(inside, 1)
 
 
 def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,

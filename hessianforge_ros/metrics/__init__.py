@@ -26,6 +26,9 @@ Comparing several methods on one region: :func:`common_region` keeps the coarse 
 prediction occupies (sampled by :func:`coverage_samples`), and passing it as ``region`` crops the GT
 and each prediction to it.
 
+Ground truth inside the scene's solids (the ground under a car, shared walls), which no ray
+reaches: :func:`inside_solids` finds it, so that a score can leave it out.
+
 Smoothness: :func:`mean_abs_curvature` averages the absolute discrete mean curvature of the
 predicted mesh over the vertices selected by :func:`flat_region_mask`, i.e. where the GT is planar.
 
@@ -33,10 +36,11 @@ Lengths are metres unless a name says otherwise (``_cm``); point arrays are floa
 """
 from __future__ import annotations
 
-from .reference import Reference, EvalInputError, load_mesh, load_reference, sample_mesh
+from .reference import Reference, EvalInputError, load_mesh, load_reference, sample_mesh, sample_surface
+from .hidden import inside_solids
 from .region import voxel_down_sample, crop_to_bounds, VoxelRegion, coverage_samples, common_region, observed_part
 from .protocol import EvalConfig, Metrics, prepare_points, nearest_distances, metrics_from_distances, evaluate_points, evaluate_mesh
 from .smoothness import vertex_mean_curvature, mean_abs_curvature, flat_region_mask
 from .figures import render_error_png, render_meshes_side_by_side
 
-__all__ = ['Reference', 'EvalInputError', 'EvalConfig', 'Metrics', 'load_mesh', 'load_reference', 'sample_mesh', 'voxel_down_sample', 'crop_to_bounds', 'VoxelRegion', 'coverage_samples', 'common_region', 'prepare_points', 'nearest_distances', 'metrics_from_distances', 'evaluate_points', 'evaluate_mesh', 'observed_part', 'vertex_mean_curvature', 'mean_abs_curvature', 'flat_region_mask', 'render_error_png', 'render_meshes_side_by_side']
+__all__ = ['Reference', 'EvalInputError', 'EvalConfig', 'Metrics', 'load_mesh', 'load_reference', 'sample_mesh', 'sample_surface', 'inside_solids', 'voxel_down_sample', 'crop_to_bounds', 'VoxelRegion', 'coverage_samples', 'common_region', 'prepare_points', 'nearest_distances', 'metrics_from_distances', 'evaluate_points', 'evaluate_mesh', 'observed_part', 'vertex_mean_curvature', 'mean_abs_curvature', 'flat_region_mask', 'render_error_png', 'render_meshes_side_by_side']

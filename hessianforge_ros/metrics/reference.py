@@ -85,7 +85,13 @@ def sample_mesh(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
     Raises:
         ValueError: the mesh has no faces or zero area.
     """
-    return _sample_triangles(np.asarray(mesh.triangles, dtype=np.float64), n, seed)
+    return sample_surface(mesh, n, seed)[0]
+
+
+def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_mesh`'s points (the same ones for the same seed) and the ``(n,)`` index of
+    the face each lies on."""
+    return _sample_triangles(np.asarray(mesh.triangles, dtype=np.float64), n, seed, faces=True)
 
 
 def _triangle_areas(triangles: np.ndarray) -> np.ndarray:
@@ -94,8 +100,9 @@ def _triangle_areas(triangles: np.ndarray) -> np.ndarray:
                                          triangles[:, 2] - triangles[:, 0]), axis=1)
 
 
-def _sample_triangles(triangles: np.ndarray, n: int, seed: int) -> np.ndarray:
-    """``n`` area-uniform points on ``(F, 3, 3)`` triangles."""
+def _sample_triangles(triangles: np.ndarray, n: int, seed: int, faces: bool = False):
+    """``n`` area-uniform points on ``(F, 3, 3)`` triangles; with ``faces``, also the ``(n,)``
+    index of the triangle of each."""
     if len(triangles) == 0:
         raise ValueError("cannot sample a mesh without faces")
     edge1 = triangles[:, 1] - triangles[:, 0]
@@ -110,4 +117,5 @@ def _sample_triangles(triangles: np.ndarray, n: int, seed: int) -> np.ndarray:
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1.0  # reflect the far half of the parallelogram back into the triangle
     u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    return triangles[face, 0] + u[:, None] * edge1[face] + v[:, None] * edge2[face]
+    points = triangles[face, 0] + u[:, None] * edge1[face] + v[:, None] * edge2[face]
+    return (points, face) if faces else points
