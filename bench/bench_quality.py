@@ -27,6 +27,8 @@ and two classical baselines:
 Every mesh is scored against OUT/sim/gt_mesh.ply with ``metrics.evaluate_mesh`` (F-score threshold
 0.1 m) inside the region that all predictions cover (``metrics.common_region``), so that parts of
 the street no scan saw do not dominate completeness, ``--jobs`` meshes at once in worker processes.
+The ground truth there leaves out what lies inside the scene's solids (``metrics.inside_solids``:
+the ground under cars and buildings, a car's body under its cabin), which no ray reaches.
 Smoothness is the mean absolute curvature of the mesh at vertices where the ground truth is planar.
 Writes OUT/quality.md, OUT/quality.json and OUT/quality.png (meshes side by side, coloured by
 their distance to the ground truth).
