@@ -119,8 +119,8 @@ def markdown(args, resolution: float, region, hidden_pct: float, ecfg, text: str
              + (f", {args.steps} steps per scan" if args.steps is not None else "") + ".",
              "", "Metrics against the ground-truth mesh inside the region every prediction covers "
              f"({len(region.codes)} voxels of {region.voxel} m), less the ground truth inside the scene's "
-             f"solids, which no ray reaches ({hidden_pct:.1f} % of it: the ground under cars and "
-             f"buildings, a car's body under its cabin); F-score threshold {ecfg.threshold} m. "
+             f"solids, which no ray reaches ({hidden_pct:.1f} % of it: surface one part of the scene has "
+             f"inside another, such as the ground under a car); F-score threshold {ecfg.threshold} m. "
              "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
              "(lower is smoother). Time: wall time of the row; peak memory: peak resident memory of "
              "the row's own process" + (f" ({args.jobs} rows ran at once, sharing the CPU)" if args.jobs > 1 else "")
