@@ -7,7 +7,7 @@ replay buffer under the training lock, in milliseconds:
 * allocation: the leaves within +-2 sigma of every hit along its ray, and around every hit one
   mesher grid step along each axis (a marching-cubes cell across a leaf face needs the leaf
   beyond; along a grazing ray the band hardly leaves the surface);
-* hit cells: the quarter-leaf cells of each leaf that hold a hit (``octree.hit_bits``), for the
+* hit cells: the quarter-leaf cells of each leaf that hold a hit (``hit_cells.hit_bits``), for the
   mesher's rule that keeps surface only near measured points;
 * seen-free marks: the leaves the last ``mesher.free_side_depth`` metres of every ray cross;
 * normals: the incidence cosine of each ray drawn for training (``normals.ScanNormals``);
@@ -36,7 +36,7 @@ import numpy as np
 
 from .config import MapperConfig
 from .normals import ScanNormals
-from .octree import hit_bits
+from .hit_cells import hit_bits
 from .raycast import first_per_cube, moved_keys, ray_cells
 from .voxels import CellKeys, column_bounds
 from .sampling import FreshStrata, Samples, pick_rays, sample_rays, valid_rays

@@ -29,33 +29,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 
 from . import morton
 from .sorted_keys import SortedKeys, grow
 from .config import OctreeConfig
+from .hit_cells import cell_centres, hit_bits
 from .interpolation import corner_weights, lattice_offsets
 from .jets import Jet
-
-
-def hit_bits(points, leaf: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Hit cells of ``points`` (N,3) m for leaves of edge ``leaf`` m: (sorted distinct leaf Morton
-    codes (M,) int64, their words (M,) int64 with bit 16x + 4y + z set for each quarter-leaf cell
-    (x, y, z) in 0..3 that holds a point)."""
-    g = np.asarray(points, dtype=np.float64).reshape(-1, 3) / leaf
-    g = g[np.isfinite(g).all(axis=1)]
-    ijk = np.floor(g).astype(np.int64)
-    sub = np.clip(np.floor((g - ijk) * 4.0).astype(np.int64), 0, 3)
-    codes = morton.encode_array(ijk)
-    bits = np.left_shift(np.int64(1), sub[:, 0] * 16 + sub[:, 1] * 4 + sub[:, 2])
-    order = np.argsort(codes, kind="stable")
-    codes, bits = codes[order], bits[order]
-    if codes.size == 0:
-        return torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.int64)
-    starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
-    return torch.from_numpy(codes[starts]), torch.from_numpy(np.bitwise_or.reduceat(bits, starts))
 
 
 @dataclass
@@ -177,18 +159,14 @@ class FeatureOctree(nn.Module):
         self._hits[ids[found]] |= bits.to(self.device_)[found]
 
     def mark_hits(self, points: torch.Tensor) -> None:
-        """Mark the hit cells of ``points`` (N,3) m (see :func:`hit_bits`)."""
+        """Mark the hit cells of ``points`` (N,3) m (see ``hit_cells.hit_bits``)."""
         self.add_hits(*hit_bits(points.detach().cpu().numpy(), self.leaf_size))
 
     def hit_cells_at(self, codes: torch.Tensor) -> torch.Tensor:
         """(P,3) float64 centres (m) of the hit cells of those of the leaves of Morton ``codes``
         (K,) that are allocated."""
         ids, found = self.leaves.find(codes.to(self.device_))
-        words = self._hits[ids[found]].cpu()
-        ijk = morton.decode(codes.cpu()[found.cpu()])
-        leaf, bit = torch.nonzero((words[:, None] >> torch.arange(64)) & 1, as_tuple=True)
-        sub = torch.stack([bit // 16, (bit // 4) % 4, bit % 4], -1)
-        return (ijk[leaf].double() + (sub.double() + 0.5) / 4.0) * self.leaf_size
+        return cell_centres(codes.cpu()[found.cpu()], self._hits[ids[found]], self.leaf_size)
 
     def add_seen(self, points: torch.Tensor) -> None:
         """Mark the leaves holding ``points`` (N,3), free space a ray crossed, as seen free."""
