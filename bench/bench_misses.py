@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from hessianforge_ros import atomic, metrics  # noqa: E402
 from hessianforge_ros.datasets.kitti import KittiSequence  # noqa: E402
-from quality.scoring import surface_points  # noqa: E402
+from quality.scoring import crop_mesh, surface_points  # noqa: E402
 
 THRESHOLD = 0.1  # m, the F-score's
 HIT_BINS = [0.0, 0.05, 0.1, 0.2, np.inf]  # m, the nearest hit's distance
@@ -44,9 +44,7 @@ def hit_distance(sim: Path, points: np.ndarray) -> np.ndarray:
 def recall_distance(mesh: trimesh.Trimesh, region, points: np.ndarray, spacing: float) -> np.ndarray:
     """(N,) distance (m) from each point to the nearest point sampled on ``mesh`` inside ``region``
     (1.5 samples per ``spacing``^2 of the mesh)."""
-    inside = region.contains(np.asarray(mesh.vertices))
-    keep = inside[np.asarray(mesh.faces)].any(axis=1)
-    cropped = trimesh.Trimesh(mesh.vertices, np.asarray(mesh.faces)[keep], process=False)
+    cropped = crop_mesh(mesh, region)
     on_mesh = metrics.sample_mesh(cropped, int(1.5 * cropped.area / spacing**2), seed=1)
     return cKDTree(on_mesh[region.contains(on_mesh)]).query(points, workers=-1)[0]
 
