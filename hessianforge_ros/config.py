@@ -148,8 +148,8 @@ class TrainerConfig:
                                          "this fraction of the data terms' gradient norm (0: off)", min=0.0)
     max_grad_norm: float = _f(10.0, "clip the gradient's total norm to this before each step (0: off)", min=0.0)
     final_steps: int = _f(0, "optimiser steps over the whole replay buffer after the last scan, the "
-                             "learning rate decayed by a cosine (map: at the end; the node: before "
-                             "its shutdown save)", min=0)
+                             "learning rate decayed by a cosine (map: at the end; the node: while no "
+                             "scan comes, and those left before its shutdown save)", min=0)
     final_lr_factor: float = _f(0.05, "learning rate at the end of the final steps, as a fraction of "
                                       "learning_rate", min=0.0, max=1.0)
     device: str = _f("auto", "auto picks CUDA when present", choices=["auto", "cpu", "cuda"])

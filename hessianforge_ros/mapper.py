@@ -163,9 +163,14 @@ class Mapper:
             self.trainer.profile = None
 
     def consolidate(self, steps: int | None = None, progress=None,
-                    deadline: float | None = None) -> dict[str, float]:
+                    deadline: float | None = None, start: int = 0) -> dict[str, float]:
         """Final steps over the whole map at a decaying learning rate (``Trainer.consolidate``)."""
-        return self.trainer.consolidate(steps, progress, deadline)
+        return self.trainer.consolidate(steps, progress, deadline, start)
+
+    def final_step(self, i: int, steps: int) -> dict[str, float]:
+        """Final step ``i`` of ``steps`` on its own (``Trainer.final_step``): the node takes them
+        one at a time while no scan comes."""
+        return self.trainer.final_step(i, steps)
 
     def integrate(self, world_points: np.ndarray, origin: np.ndarray, steps: int | None = None) -> dict:
         """Ingest one posed scan, then ``steps`` (default trainer.steps_per_scan) optimiser steps;

@@ -34,7 +34,9 @@ sensor, the next scans are thinned (``workers.Pacer``: a share of their hits is 
 less than ``node.min_share``, and as many rays drawn), not dropped; only a scan arriving with
 ``node.max_in_flight`` still in the front end is dropped, and so is the oldest update queued for
 training when 4 x ``node.max_in_flight`` wait there (memory stays bounded when applying lags). The training thread steps on the replay buffer continuously while scans
-come, then until it has run ``trainer.steps_per_scan`` steps per scan ingested, then rests. The
+come, then until it has run ``trainer.steps_per_scan`` steps per scan ingested; while no scan comes
+it then settles the map with ``trainer.final_steps`` final steps (replay only, learning rate
+decayed, as ``map`` ends; a scan ends them), then rests. The
 meshing thread (``workers.MeshWorker``, every ``node.mesh_period`` s, at training's priority and
 at most a quarter of the time) re-meshes around the sensor when the field changed and someone
 subscribes to ``~/mesh``; otherwise it does nothing, and the CPU learns.
@@ -52,7 +54,7 @@ failed + in flight. ``failed`` are odometry failures, scans with no point in the
 and failures to write an update into the map.
 
 SIGINT / SIGTERM end the spin loop; within ``node.shutdown_timeout`` seconds the scans still in
-the front end are ingested, up to ``trainer.final_steps`` steps over the whole map settle the
+the front end are ingested, the final steps not yet taken since the last scan settle the
 field (on every core; progress logged every ``node.status_period``; they end in time for the save,
 whose length is estimated by meshing a sample of the map), then (with ``node.save_on_shutdown``
 and something mapped) mesh.ply and poses.txt are written once and the process exits with status 0
@@ -150,7 +152,8 @@ class MapperNode(MapFiles, Node):
         self.pacer = Pacer(min_share=ncfg.min_share)
         self.training = TrainingWorker(self.mapper, self.cfg.trainer.steps_per_scan,
                                        self._on_training_error, self._on_applied,
-                                       max_pending=4 * ncfg.max_in_flight)
+                                       max_pending=4 * ncfg.max_in_flight,
+                                       final_steps=self.cfg.trainer.final_steps)
 
         try:
             self.tf = TfOutput(self, ncfg)
@@ -242,7 +245,8 @@ class MapperNode(MapFiles, Node):
             setattr(getattr(self.cfg, section), name, value)
             apply = {"node.mesh_period": lambda v: setattr(self.meshing, "period", v),
                      "node.min_share": lambda v: setattr(self.pacer, "min_share", v),
-                     "trainer.steps_per_scan": lambda v: setattr(self.training, "steps_per_scan", v)}.get(key)
+                     "trainer.steps_per_scan": lambda v: setattr(self.training, "steps_per_scan", v),
+                     "trainer.final_steps": lambda v: setattr(self.training, "final_steps", v)}.get(key)
             if apply is not None:
                 apply(value)
             self.get_logger().info(f"{key} set to {value!r}")

@@ -81,20 +81,26 @@ class MapFiles:
 
     # ------------------------------------------------------------------ shutdown
     def final_steps(self, deadline: float, save_s: float = 0.0) -> None:
-        """Up to ``trainer.final_steps`` replay-only steps, learning rate decayed
-        (``Trainer.consolidate``), until ``deadline`` (time.monotonic()); ``save_s``: the time
-        the save after them is expected to take (s, logged). A signal (KeyboardInterrupt) or an
-        error ends them early; the field as it is then gets saved."""
+        """The ``trainer.final_steps`` replay-only steps, learning rate decayed
+        (``Trainer.consolidate``), that the training thread did not take while no scan came
+        since the last one, until ``deadline`` (time.monotonic()); ``save_s``: the time the save
+        after them is expected to take (s, logged). A signal (KeyboardInterrupt) or an error ends
+        them early; the field as it is then gets saved."""
         steps = self.cfg.trainer.final_steps
         if steps <= 0 or self.ingested == 0:
             return
         log, started = self.get_logger(), time.monotonic()
-        log.info(f"final steps: {steps} over the whole map before saving, for at most "
-                 f"{max(0.0, deadline - started):.0f} s (a second signal skips the rest; the "
-                 f"save takes about {save_s:.0f} s)")
+        done = min(self.training.final_done, steps)  # the training thread has stopped
+        if done >= steps:
+            log.info(f"final steps: all {steps} ran while no scan came, since the last one: saving")
+            return
+        log.info(f"final steps: {steps - done} over the whole map before saving"
+                 + (f" ({done} of {steps} ran while no scan came)" if done else "")
+                 + f", for at most {max(0.0, deadline - started):.0f} s (a second signal skips the "
+                 f"rest; the save takes about {save_s:.0f} s)")
         progress = Throttle(self.cfg.node.status_period)
         progress.admit("final steps")  # the line above is the first of the period
-        done = 0
+        start = done
 
         def logged(steps_range):
             nonlocal done
@@ -106,7 +112,7 @@ class MapFiles:
 
         try:
             self._in_final_steps = True  # a second stop signal ends them (KeyboardInterrupt)
-            losses = self.mapper.consolidate(progress=logged, deadline=deadline)
+            losses = self.mapper.consolidate(progress=logged, deadline=deadline, start=start)
             log.info(f"final steps: {done}/{steps} in {time.monotonic() - started:.1f} s, "
                      f"loss {losses.get('total', float('nan')):.4f}")
         except KeyboardInterrupt:

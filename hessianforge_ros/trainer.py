@@ -311,7 +311,7 @@ class Trainer:
         self.feature_optimizer.lr = lr
 
     def consolidate(self, steps: int | None = None, progress=None,
-                    deadline: float | None = None) -> dict[str, float]:
+                    deadline: float | None = None, start: int = 0) -> dict[str, float]:
         """Final steps over the whole map once the scans are in (offline mapping, node shutdown).
 
         While scans arrive, Adam runs at a constant learning rate and part of every batch comes
@@ -320,24 +320,33 @@ class Trainer:
         buffer alone and decay the learning rate by a cosine to ``final_lr_factor`` of its value,
         which averages that jitter out; the learning rate is restored afterwards, so mapping can
         go on. ``progress``, if given, wraps the step range (e.g. tqdm); ``deadline`` (a
-        ``time.monotonic()`` value) ends them early. ``stats.scan_max`` then holds the final steps'
-        maxima, as it holds a scan's. Returns the last step's losses.
+        ``time.monotonic()`` value) ends them early; ``start``: the steps before it were taken
+        already (:meth:`final_step`, one at a time), so the schedule goes on from there.
+        ``stats.scan_max`` then holds the final steps' maxima, as it holds a scan's. Returns the
+        last step's losses.
         """
         steps = self.cfg.trainer.final_steps if steps is None else steps
-        lr0, end = self.cfg.trainer.learning_rate, self.cfg.trainer.final_lr_factor
         losses: dict[str, float] = {}
         with self.lock:
             self.stats.scan_max = {}
-        try:
-            for i in (progress or iter)(range(steps)):
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                cosine = 0.5 * (1.0 + math.cos(math.pi * i / max(1, steps - 1)))
-                self.set_learning_rate(lr0 * (end + (1.0 - end) * cosine))
-                losses = self.step(replay_only=True)
-        finally:
-            self.set_learning_rate(lr0)
+        for i in (progress or iter)(range(start, steps)):
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            losses = self.final_step(i, steps)
         return losses
+
+    def final_step(self, i: int, steps: int) -> dict[str, float]:
+        """Step ``i`` (from 0) of ``steps`` final steps: a batch of the replay buffer alone at the
+        learning rate the cosine gives step ``i`` (``trainer.final_lr_factor`` of it at the last);
+        the learning rate is restored after it. Returns its losses (empty: nothing to train on)."""
+        lr0, end = self.cfg.trainer.learning_rate, self.cfg.trainer.final_lr_factor
+        cosine = 0.5 * (1.0 + math.cos(math.pi * i / max(1, steps - 1)))
+        with self.lock:
+            self.set_learning_rate(lr0 * (end + (1.0 - end) * cosine))
+            try:
+                return self.step(replay_only=True)
+            finally:
+                self.set_learning_rate(lr0)
 
     # ------------------------------------------------------------------ outputs
     def snapshot(self, lo=None, hi=None) -> NeuralSDF:

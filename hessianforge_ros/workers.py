@@ -93,17 +93,23 @@ class TrainingWorker(threading.Thread):
     """The one thread that changes the map: it writes each scan's update into it (``add``), and
     runs optimiser steps on the replay buffer, continuously while scans come in and after they
     stop until it has run ``steps_per_scan`` steps for every scan ingested (the offline schedule's
-    total); then it rests until the next scan.
+    total). Then, while no scan comes, it settles the map with ``final_steps`` final steps (the
+    replay buffer alone, learning rate decayed: ``Mapper.final_step``), which ``map`` runs after
+    the last scan; a scan that arrives ends them, and the next pause starts them over. Then it
+    rests until the next scan. ``final_done``: those run since the last scan.
 
     Updates are applied between two steps, so they never wait for the training lock: written by
     another thread, they waited for it behind step after step (the lock is not fair), and at
     10 Hz two thirds of a drive's scans were still unapplied when it ended.
     """
 
-    def __init__(self, mapper, steps_per_scan: int, on_error, on_applied=None, max_pending: int = 32):
+    def __init__(self, mapper, steps_per_scan: int, on_error, on_applied=None, max_pending: int = 32,
+                 final_steps: int = 0):
         super().__init__(name="training", daemon=True)
         self.mapper = mapper
         self.steps_per_scan = steps_per_scan
+        self.final_steps = final_steps
+        self.final_done = 0  # final steps taken since the last scan joined the map
         self.on_error = on_error  # called with the exception of a failed step or update
         self.on_applied = on_applied  # called with each update once it is in the map
         self.steps = 0
@@ -131,6 +137,7 @@ class TrainingWorker(threading.Thread):
     def scans_added(self, count: int = 1) -> None:
         """``count`` scans joined the map: that many more scans' worth of steps."""
         self._budget += count * self.steps_per_scan
+        self.final_done = 0
         self._wake.set()
 
     @property
@@ -154,21 +161,38 @@ class TrainingWorker(threading.Thread):
         _yield_to_others()
         while not self._halt.is_set():
             self._apply_pending()
-            if self._budget <= 0:
+            if self._budget > 0:
+                self._train()
+            elif self.final_done < self.final_steps and self.steps > 0:
+                self._settle()
+            else:
                 self._wake.wait(0.5)
                 self._wake.clear()
-                continue
-            try:
-                if not self.mapper.step():
-                    self._budget = 0  # nothing to train on yet
-                    continue
-                self.steps += 1
-                self._budget -= 1
-            except Exception as exc:  # a failed step must not end training
-                self.failed += 1
-                self.on_error(exc)
-                self._budget = max(0, self._budget - 1)
         self._apply_pending()  # what came before the stop still joins the map
+
+    def _train(self) -> None:
+        """One step of the scans' budget."""
+        try:
+            if not self.mapper.step():
+                self._budget = 0  # nothing to train on yet
+                return
+            self.steps += 1
+            self._budget -= 1
+        except Exception as exc:  # a failed step must not end training
+            self.failed += 1
+            self.on_error(exc)
+            self._budget = max(0, self._budget - 1)
+
+    def _settle(self) -> None:
+        """One final step while no scan comes (counted in ``steps`` too)."""
+        i = self.final_done
+        self.final_done += 1  # a failing step is not retried either
+        try:
+            if self.mapper.final_step(i, self.final_steps):
+                self.steps += 1
+        except Exception as exc:
+            self.failed += 1
+            self.on_error(exc)
 
     def stop(self, timeout: float | None = None) -> bool:
         """Stop after the step at hand (updates queued before are applied). True when stopped."""

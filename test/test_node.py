@@ -527,7 +527,8 @@ def test_mapper_node_end_to_end(prefix, tmp_path, monkeypatch):
         code = run.stop(signal.SIGINT)
         text = run.text()
         assert code == 0, text
-    assert "final steps: 1000000 over the whole map before saving" in text
+    # the training thread may have taken some of them while no scan came: the rest run now
+    assert re.search(r"final steps: \d+ over the whole map before saving", text), text
     assert re.search(r"final steps interrupted after \d+/1000000: saving the field as it is", text), text
     assert (out_dir / "mesh.ply").is_file() and (out_dir / "poses.txt").is_file(), text
     poses = np.loadtxt(out_dir / "poses.txt", ndmin=2)

@@ -524,6 +524,14 @@ def test_final_steps_decay_the_learning_rate_over_replayed_batches_and_restore_i
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
     assert all(g["lr"] == lr0 for g in tr.optimizer.param_groups) and tr.feature_optimizer.lr == lr0
 
+    # taken one at a time (the node, while no scan comes), then the rest: the same schedule
+    seen.clear()
+    for i in range(2):
+        tr.final_step(i, 5)
+        assert tr.feature_optimizer.lr == lr0  # restored after each
+    tr.consolidate(5, start=2)
+    assert len(seen) == 5 and [lr for lr, _ in seen] == pytest.approx(lrs)
+
 
 def test_final_steps_fit_the_surface_better_than_as_many_constant_rate_steps():
     # the same map finished two ways: 200 more ordinary steps, or 200 final steps

@@ -56,6 +56,17 @@ class _FakeMapper:
         return {"total": 1.0}
 
 
+class _SettlingMapper(_FakeMapper):
+    def __init__(self):
+        super().__init__()
+        self.final = []  # (i, steps) of each final step taken
+
+    def final_step(self, i, steps):
+        self.final.append((i, steps))
+        time.sleep(0.001)
+        return {"total": 1.0}
+
+
 def _wait(condition, timeout=10.0):
     deadline = time.monotonic() + timeout
     while not condition() and time.monotonic() < deadline:
@@ -75,6 +86,29 @@ def test_training_worker_runs_the_steps_scans_earn_then_rests():
         assert worker.steps == 5 and worker.failed == 1 and "bad step 4" in str(errors[0])
         worker.scans_added()
         assert _wait(lambda: mapper.steps == 9)
+    finally:
+        assert worker.stop(timeout=10.0)
+
+
+def test_training_worker_settles_the_map_while_no_scan_comes_and_a_scan_ends_it():
+    mapper = _SettlingMapper()
+    worker = TrainingWorker(mapper, steps_per_scan=3, on_error=print, final_steps=20)
+    worker.start()
+    try:
+        worker.scans_added()
+        assert _wait(lambda: worker.final_done == 20)
+        time.sleep(0.1)
+        assert mapper.steps == 3  # the scan's budget first, then the final steps, then rest
+        assert mapper.final == [(i, 20) for i in range(20)] and worker.steps == 23
+        # a scan in the middle of the next pause's final steps ends them; the pause after it
+        # starts them over from the first
+        mapper.final.clear()
+        worker.final_steps = 10**6
+        worker.scans_added()
+        assert _wait(lambda: len(mapper.final) > 5)
+        worker.scans_added()
+        assert _wait(lambda: mapper.steps == 9)
+        assert _wait(lambda: [i for i, _ in mapper.final].count(0) == 2)
     finally:
         assert worker.stop(timeout=10.0)
 
@@ -193,3 +227,41 @@ def test_front_end_process_poses_and_prepares_scans_in_order_and_survives_a_bad_
     finally:
         front.close()
     assert not front.alive
+
+
+def test_shutdown_runs_only_the_final_steps_the_pause_before_left():
+    from types import SimpleNamespace
+
+    from hessianforge_ros.config import MapperConfig
+    from hessianforge_ros.node_files import MapFiles
+
+    class Log:
+        def __init__(self):
+            self.lines = []
+
+        def info(self, text):
+            self.lines.append(text)
+        warning = error = info
+
+    class Mapper:
+        def __init__(self):
+            self.starts = []
+
+        def consolidate(self, progress=None, deadline=None, start=0):
+            self.starts.append(start)
+            for _ in progress(range(start, cfg.trainer.final_steps)):
+                pass
+            return {"total": 0.5}
+
+    cfg = MapperConfig()
+    cfg.trainer.final_steps = 10
+    log = Log()
+    node = SimpleNamespace(cfg=cfg, ingested=3, mapper=Mapper(), training=SimpleNamespace(final_done=4),
+                           get_logger=lambda: log)
+    MapFiles.final_steps(node, deadline=time.monotonic() + 60.0)
+    assert node.mapper.starts == [4]  # the schedule goes on where the pause left it
+    assert "6 over the whole map before saving (4 of 10 ran while no scan came)" in log.lines[0]
+    assert "final steps: 10/10" in log.lines[-1]
+    node.training.final_done = 10  # the map settled while the robot stood still: nothing to run
+    MapFiles.final_steps(node, deadline=time.monotonic() + 60.0)
+    assert node.mapper.starts == [4] and "all 10 ran while no scan came" in log.lines[-1]
