@@ -99,15 +99,9 @@ def plot(panels: list, window: list[float], path: Path) -> None:
             ax.set_aspect("equal")
             fig.colorbar(sc, ax=ax, fraction=0.02)
     fig.tight_layout()
-    atomic.write_bytes(path, _png(fig))
+    with atomic.atomic_path(path) as temporary:
+        fig.savefig(temporary, format="png", dpi=80)
     plt.close(fig)
-
-
-def _png(fig) -> bytes:
-    import io
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    return buf.getvalue()
 
 
 def main(argv=None) -> int:
