@@ -69,9 +69,12 @@ def near_points(mesh, boxes: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.
 
 
 def summary(points: np.ndarray, d: np.ndarray, q: np.ndarray) -> dict:
+    """Mean |distance| (cm) overall and by face orientation and x bin, mean signed distance."""
     axis = q.argmax(axis=1)
     edge = np.sort(q, axis=1)[:, 1] > -EDGE
-    cm = lambda m: float(100 * np.abs(d[m]).mean()) if m.any() else float("nan")  # noqa: E731
+
+    def cm(m: np.ndarray) -> float:
+        return float(100 * np.abs(d[m]).mean()) if m.any() else float("nan")
     out = {"points": int(len(d)), "abs_cm": cm(np.ones(len(d), bool)),
            "signed_cm": float(100 * d.mean()) if len(d) else float("nan")}
     for name, a in (("top", 2), ("across_x", 0), ("across_y", 1)):
