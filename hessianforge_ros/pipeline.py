@@ -74,14 +74,17 @@ class MappedSequence:
 
 def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = None,
                  poses: str = "odometry", steps: int | None = None, final_steps: int | None = None,
-                 pipelined: bool = True, source: str = "", on_scan=None) -> MappedSequence:
+                 pipelined: bool = True, source: str = "", on_scan=None,
+                 checkpoint=None) -> MappedSequence:
     """Map ``scans`` (``total`` of them, for the progress bar) posed by KISS-ICP (``poses``
     "odometry") or by their ground truth ("gt"): ``steps`` optimiser steps a scan (default
     ``trainer.steps_per_scan``), then ``final_steps`` (default ``trainer.final_steps``). With
     odometry and a ground truth for every scan, the odometry frame is anchored to the ground
     truth at the first pose's time, so mesh and poses land in the dataset's frame. ``source``
     names the input in errors; ``on_scan(mapper, scan)``, if given, is called after each scan is
-    mapped (benchmarks sample memory there). Raises ValueError (no scan, a scan without its pose, a failed
+    mapped (benchmarks sample memory there). ``checkpoint``, a path, if given: the trained map is
+    saved there after the final steps (``Mapper.save_checkpoint``; in the map's own frame, which
+    with odometry is the first scan's, before the anchoring). Raises ValueError (no scan, a scan without its pose, a failed
     scan) or RuntimeError (the front-end process)."""
     use_odometry = poses == "odometry"
     front = None
@@ -128,6 +131,10 @@ def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = N
         mapper.consolidate(final_steps, progress=lambda todo: tqdm(
             todo, desc="final steps", unit="step", disable=len(todo) == 0))
         timing["final_s"] = time.perf_counter() - t_final
+        if checkpoint is not None:
+            t_save = time.perf_counter()
+            mapper.save_checkpoint(checkpoint)  # the front end's state is asked of its process
+            timing["checkpoint_s"] = time.perf_counter() - t_save
         t3 = time.perf_counter()
         mesh = mapper.full_mesh(refine=False, live=True)  # training is over
         if use_odometry and len(gt_track) == n:

@@ -461,6 +461,27 @@ def test_map_writes_mesh_poses_and_per_scan_loss_maxima(tmp_path):
     assert {"bce", "grad_norm"} <= set(run["final_loss_max"])
     assert all(b > 0 for b in maxima["bce"]) and maxima["total"][0] >= maxima["bce"][0]
     assert len((out / "poses.txt").read_text().splitlines()) == 3 and (out / "mesh.ply").stat().st_size > 0
+    assert not (out / "map.pt").exists()  # only with --save-map
+
+
+def test_map_saves_the_trained_map_that_the_mesh_tool_meshes_as_map_did(tmp_path):
+    # `map --save-map` then `mesh map.pt`: the same mesh as map's own, so a batch run can be
+    # meshed again at other mesher settings without training again; the front end's hit map
+    # (kept in its own process while mapping) is in the file, so mapping can go on from it.
+    import trimesh
+    from hessianforge_ros.tools import map as map_tool, mesh as mesh_tool, simulate
+    sim = tmp_path / "sim"
+    assert simulate.main(["--frames", "3", "--beams", "16", "--columns", "256", "--out", str(sim)]) == 0
+    out = tmp_path / "map"
+    assert map_tool.main([str(sim), "--poses", "gt", "--out", str(out), "--steps", "30", "--final-steps", "10",
+                          "--no-refine", "--save-map", *TINY_MAP]) == 0
+    assert mesh_tool.main([str(out / "map.pt"), "--out", str(tmp_path / "again.ply"), "--no-refine"]) == 0
+    made, again = (trimesh.load(p, force="mesh", process=False) for p in (out / "mesh.ply", tmp_path / "again.ply"))
+    assert len(made.faces) > 100 and made.faces.shape == again.faces.shape
+    np.testing.assert_allclose(np.sort(again.vertices, axis=0), np.sort(made.vertices, axis=0), atol=1e-5)
+    restored = Mapper.from_checkpoint(out / "map.pt", use_odometry=False)
+    assert len(restored.poses) == 3
+    assert len(restored.front.state()["hit_map"]) > 0
 
 
 

@@ -3,7 +3,8 @@
 The folder's scans may be KITTI ``.bin`` files or ``.ply`` / ``.pcd`` point files (MaiCity, Newer
 College): see :mod:`hessianforge_ros.datasets.kitti`.
 
-Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world) and
+Writes DIR/mesh.ply (refined, full resolution), DIR/poses.txt (KITTI 3x4 rows, LiDAR -> world),
+with ``--save-map`` DIR/map.pt (the trained map, as the node's ``~/save_map`` writes it) and
 DIR/run.json (timings; peak memory, resident and, when torch uses CUDA, the GPU's; settings; and per
 scan the maximum of each loss term and of the gradient norm over its steps, then the same over the
 final steps: a diverging run shows there).
@@ -32,7 +33,8 @@ def parse_args(argv):
                     "poses.txt, calib.txt; or .ply / .pcd scans in velodyne/, ply/ or pcd/, as MaiCity "
                     "and Newer College ship them) or a rosbag2 of PointCloud2, with the same engine as "
                     "the node.",
-        epilog="Outputs: DIR/mesh.ply, DIR/poses.txt (KITTI rows, LiDAR -> world), DIR/run.json.\n"
+        epilog="Outputs: DIR/mesh.ply, DIR/poses.txt (KITTI rows, LiDAR -> world), DIR/run.json, "
+               "DIR/map.pt (--save-map).\n"
                "Parameters (set them in the --params YAML, ROS 2 parameter-file format):\n" + describe())
     p.add_argument("sequence", type=Path,
                    help="KITTI-layout sequence folder or rosbag2 (folder or .mcap/.db3)")
@@ -51,6 +53,11 @@ def parse_args(argv):
     p.add_argument("--topic", default=None, help="bag PointCloud2 topic (default: the only one)")
     p.add_argument("--gt-topic", default="/ground_truth", help="bag ground-truth Odometry topic")
     p.add_argument("--no-refine", action="store_true", help="skip the test-time mesh refinement")
+    p.add_argument("--save-map", action="store_true",
+                   help="also write DIR/map.pt, the trained map, as the node's ~/save_map does: "
+                        "`mesh DIR/map.pt` meshes it again (other mesher.* / refine.* settings), "
+                        "`mapper` goes on from it (node.map_file); with --poses odometry it is in "
+                        "the odometry frame (the first scan's pose), not the ground truth's")
     p.add_argument("--threads", type=int, default=0,
                    help="torch threads for training (default: every core)")
     p.add_argument("--one-process", action="store_true",
@@ -91,13 +98,13 @@ def main(argv=None) -> int:
     cfg.trainer.torch_threads = args.threads or cores
     try:
         total, scans = open_scans(args.sequence, args.start, args.frames, args.topic, args.gt_topic)
+        args.out.mkdir(parents=True, exist_ok=True)
         done = map_sequence(cfg, scans, total, args.poses, args.steps, args.final_steps, pipelined,
-                            str(args.sequence))
+                            str(args.sequence), checkpoint=args.out / "map.pt" if args.save_map else None)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"map: {exc}", file=sys.stderr)
         return 2
     mapper, mesh = done.mapper, done.mesh
-    args.out.mkdir(parents=True, exist_ok=True)
     atomic.export_mesh(mesh, args.out / "mesh.ply")
     mapper.save_poses(args.out / "poses.txt")
     run = {
