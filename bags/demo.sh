@@ -27,10 +27,10 @@ trap 'kill -INT $node 2>/dev/null || true' EXIT
 
 echo "== replaying $demo/bag into it at the recorded rate (10 scans a second)"
 "$lib/replay" "$demo/bag" --topics /points --rate 1.0 --wait-for-subscribers --wait-timeout 120
-echo "== the drive is over: training goes on until it has run its steps for every scan (at most 3 min)"
+echo "== the drive is over: training runs its steps for every scan, then settles the map with its final steps (at most 5 min)"
 python - "$out/mapper.log" <<'PY'
 import re, sys, time
-log, last, still, deadline = sys.argv[1], None, 0, time.monotonic() + 180
+log, last, still, deadline = sys.argv[1], None, 0, time.monotonic() + 300
 pattern = re.compile(r"\| training [\d.]+ steps/s, (\d+) steps")
 while time.monotonic() < deadline and still < 3:
     time.sleep(2)
