@@ -76,6 +76,11 @@ class Pacer:
 
 
 BACKGROUND_NICENESS = 10  # training and meshing yield the CPU to the front end, DDS and services
+# seconds the training thread sleeps after each step, so that a thread waiting for the map's lock
+# (the status line, the live mesh, the save service) gets it: a Python lock is not handed over in
+# turn, and the thread that released it took it back first, step after step, for seconds
+# (test_the_map_stays_reachable_while_the_worker_settles_it); about 1 % of a step
+HANDOFF_S = 0.001
 
 
 def _yield_to_others() -> None:
@@ -163,8 +168,10 @@ class TrainingWorker(threading.Thread):
             self._apply_pending()
             if self._budget > 0:
                 self._train()
+                time.sleep(HANDOFF_S)
             elif self.final_done < self.final_steps and self.steps > 0:
                 self._settle()
+                time.sleep(HANDOFF_S)
             else:
                 self._wake.wait(0.5)
                 self._wake.clear()

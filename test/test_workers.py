@@ -5,6 +5,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros.config import config_from_flat
@@ -109,6 +110,40 @@ def test_training_worker_settles_the_map_while_no_scan_comes_and_a_scan_ends_it(
         worker.scans_added()
         assert _wait(lambda: mapper.steps == 9)
         assert _wait(lambda: [i for i, _ in mapper.final].count(0) == 2)
+    finally:
+        assert worker.stop(timeout=10.0)
+
+
+@pytest.mark.parametrize("phase", ["scans' steps", "final steps"])
+def test_the_map_stays_reachable_while_the_worker_trains(phase):
+    # The node's status line, its live mesh and the save service take the map's lock between two
+    # steps. A Python lock is not handed over in turn: the training thread that released it took
+    # it back before a waiter woke, and while the map settled they waited seconds. Count the
+    # steps run from asking for the lock to getting it: about one when it changes hands between
+    # steps. Without the worker's pause after each step the final steps gave a median of 17-19
+    # (the scans' steps happened to hand it over; they are held to the same bound).
+    from hessianforge_ros.mapper import Mapper
+    cfg = config_from_flat({"decoder.hidden_dim": 16, "decoder.latent_dim": 4, "trainer.batch_size": 512,
+                            "sampling.rays_per_scan": 2000, "loss.hessian_samples": 16,
+                            "trainer.torch_threads": 1})
+    mapper, rng = Mapper(cfg, use_odometry=False), np.random.default_rng(0)
+    for origin in ([0.0, 0.0, 1.5], [1.0, 0.0, 1.5]):
+        o = np.array(origin)
+        mapper.ingest(scenes.scan(o, noise=0.01, rng=rng, max_range=12.0)[0], o)
+    settle = phase == "final steps"
+    worker = TrainingWorker(mapper, steps_per_scan=1 if settle else 10**6, on_error=print,
+                            final_steps=10**6 if settle else 0)
+    worker.start()
+    try:
+        worker.scans_added()
+        assert _wait(lambda: worker.steps > 3 and (worker.final_done > 0) == settle)
+        passed = []
+        for _ in range(15):
+            before = worker.steps
+            with mapper.lock:
+                passed.append(worker.steps - before)
+            time.sleep(0.02)
+        assert np.median(passed) <= 2, passed
     finally:
         assert worker.stop(timeout=10.0)
 
