@@ -84,8 +84,8 @@ def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = N
     names the input in errors; ``on_scan(mapper, scan)``, if given, is called after each scan is
     mapped (benchmarks sample memory there). ``checkpoint``, a path, if given: the trained map is
     saved there after the final steps (``Mapper.save_checkpoint``; in the map's own frame, which
-    with odometry is the first scan's, before the anchoring). Raises ValueError (no scan, a scan without its pose, a failed
-    scan) or RuntimeError (the front-end process)."""
+    with odometry is the first scan's, before the anchoring). Raises ValueError (no scan, a scan
+    without its pose, a failed scan) or RuntimeError (the front-end process)."""
     use_odometry = poses == "odometry"
     front = None
     try:

@@ -19,8 +19,9 @@ PROFILES: dict[str, dict[str, Any]] = {
     # no scan drew from go first (60 scans of the 64-beam street, bench_coverage: recall 48.3 ->
     # 55.4 %, the TSDF's 53.1 %; precision 97.7 -> 97.0 %); a smaller box re-meshed, less often (a local mesh
     # of the default 25 m box took 8.8 s; beside training and ingestion, meshing slows both);
-    # 2000 final steps, which the node runs while no scan comes (on the square's quality bench,
-    # against 400: F 96.6 -> 97.4 %, accuracy 2.12 -> 1.94 cm; about 4 min of one core)
+    # 2000 final steps, which the node runs while no scan comes (about 4 min of a core; against
+    # 400, the full method's F on the street / square / hills quality benches 98.2 / 96.6 / 99.0
+    # -> 98.5 / 97.3 / 99.2 %, accuracy 1.68 / 2.06 / 1.39 -> 1.50 / 1.89 / 1.28 cm)
     "cpu": {"decoder.hidden_dim": 64, "decoder.latent_dim": 16, "trainer.batch_size": 2048,
             "loss.hessian_samples": 64, "sampling.rays_per_scan": 4000, "sampling.ray_stratum": 0.2,
             "sampling.normal_map_voxel": 0.2, "mesher.local_radius": 15.0,

@@ -79,7 +79,7 @@ BACKGROUND_NICENESS = 10  # training and meshing yield the CPU to the front end,
 # seconds the training thread sleeps after each step, so that a thread waiting for the map's lock
 # (the status line, the live mesh, the save service) gets it: a Python lock is not handed over in
 # turn, and the thread that released it took it back first, step after step, for seconds
-# (test_the_map_stays_reachable_while_the_worker_settles_it); about 1 % of a step
+# (test_the_map_stays_reachable_while_the_worker_trains); about 1 % of a step
 HANDOFF_S = 0.001
 
 
