@@ -19,9 +19,12 @@ if [ ! -d "$demo/bag" ]; then
 fi
 
 mkdir -p "$out"
-rm -f "$out/mesh.ply" "$out/poses.txt"
+rm -f "$out/mesh.ply" "$out/poses.txt" "$out/map.pt"
 echo "== starting the mapper node (its settings for this device, params/demo.yaml on top; log: $out/mapper.log)"
-"$lib/mapper" --ros-args --params-file params/demo.yaml -p node.output_dir:="$out" >"$out/mapper.log" 2>&1 &
+# shutdown_save mesh: the demo scores the mesh, so the node writes it however long it takes (by
+# default it saves map.pt instead when meshing would outlast node.shutdown_timeout)
+"$lib/mapper" --ros-args --params-file params/demo.yaml -p node.output_dir:="$out" \
+  -p node.shutdown_save:=mesh >"$out/mapper.log" 2>&1 &
 node=$!
 trap 'kill -INT $node 2>/dev/null || true' EXIT
 
