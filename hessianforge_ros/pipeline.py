@@ -12,6 +12,7 @@ import collections
 import itertools
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -75,7 +76,7 @@ class MappedSequence:
 def map_sequence(cfg: MapperConfig, scans: Iterable[Scan], total: int | None = None,
                  poses: str = "odometry", steps: int | None = None, final_steps: int | None = None,
                  pipelined: bool = True, source: str = "", on_scan=None,
-                 checkpoint=None) -> MappedSequence:
+                 checkpoint: str | Path | None = None) -> MappedSequence:
     """Map ``scans`` (``total`` of them, for the progress bar) posed by KISS-ICP (``poses``
     "odometry") or by their ground truth ("gt"): ``steps`` optimiser steps a scan (default
     ``trainer.steps_per_scan``), then ``final_steps`` (default ``trainer.final_steps``). With

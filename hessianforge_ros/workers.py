@@ -168,13 +168,13 @@ class TrainingWorker(threading.Thread):
             self._apply_pending()
             if self._budget > 0:
                 self._train()
-                time.sleep(HANDOFF_S)
             elif self.final_done < self.final_steps and self.steps > 0:
                 self._settle()
-                time.sleep(HANDOFF_S)
             else:
                 self._wake.wait(0.5)
                 self._wake.clear()
+                continue
+            time.sleep(HANDOFF_S)  # the map's lock to whoever waits for it
         self._apply_pending()  # what came before the stop still joins the map
 
     def _train(self) -> None:
