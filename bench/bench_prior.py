@@ -168,7 +168,7 @@ def render(runs: dict, summary: dict, path: Path) -> None:
             ax.hlines(statistics.fmean(values), x - 0.1, x + 0.1, color=colour)
     ax.set_xticks(range(len(summary)), list(summary))
     ax.set_ylabel("Chamfer-L1 (m)")
-    ax.set_title(f"{path.parent.name}: V-cycle vs + Hessian, one dot per seed", fontsize=9)
+    ax.set_title(f"{path.parent.name}: V-cycle vs + Hessian,\none dot per seed", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
