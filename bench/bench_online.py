@@ -12,7 +12,8 @@ Run it in the built environment (``make bench-online``). It
    pose to the first mesh that includes it; it samples the resident memory of the node and its
    front-end process;
 3. stops the node right after the last scan (SIGINT): it ingests what is in flight, runs its final
-   steps within ``node.shutdown_timeout`` and saves mesh.ply;
+   steps within ``node.shutdown_timeout`` and saves mesh.ply (or map.pt where the mesh would not
+   fit the timeout: the bench then meshes it with the ``mesh`` tool, as the node's log says);
 4. maps the same scans offline with ``map`` and the same settings, odometry poses: once with as
    many training steps as the node took (its compute), once with unlimited time
    (``trainer.steps_per_scan`` steps a scan, then the final steps);
@@ -193,14 +194,32 @@ def run_online(seq: Path, settings: Path, out: Path, env: dict) -> dict:
         watcher.close()
     text, s = last_status(node, out / "mapper.log")
     final = FINAL.findall(text)
+    saved = mesh_saved_map(out, env)
     return {"received": int(s[0]), "ingested": int(s[1]), "thinned": int(s[2]), "dropped": int(s[3]),
             "malformed": int(s[4]), "failed": int(s[5]), "front_end_ms": int(s[7]),
             "share_last": float(s[8]), "training_steps_per_s": float(s[9]), "steps_online": int(s[10]),
             "final_steps": int(final[-1][0]) if final else 0,
-            "drive_s": drive_s, "stop_to_exit_s": stop_s, "peak_rss_mb": peak,
+            "drive_s": drive_s, "stop_to_exit_s": stop_s, "peak_rss_mb": peak, "saved": saved,
             "pose_to_mesh_s": {"median": float(np.median(delays)) if delays else None,
                                "max": float(np.max(delays)) if delays else None,
                                "count": len(delays)}}
+
+
+def mesh_saved_map(out: Path, env: dict) -> str:
+    """What the node saved at shutdown. Where its whole mesh would not have fitted
+    ``node.shutdown_timeout`` it saved map.pt instead (``node.shutdown_save``); that map is then
+    meshed as its log says, with the ``mesh`` tool (refined, as ``~/save_mesh`` does), into
+    ``out``/mesh.ply."""
+    if (out / "mesh.ply").exists():
+        return "mesh.ply"
+    if not (out / "map.pt").exists():
+        raise RuntimeError(f"the node saved neither mesh.ply nor map.pt in {out}")
+    started = time.perf_counter()
+    done = subprocess.run([str(LIB / "mesh"), str(out / "map.pt"), "--out", str(out / "mesh.ply")],
+                          capture_output=True, text=True, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"mesh failed on the node's map.pt:\n{done.stderr[-3000:]}")
+    return f"map.pt, meshed after the node's exit by the mesh tool in {time.perf_counter() - started:.0f} s"
 
 
 def run_offline(seq: Path, settings: Path, out: Path, env: dict, overrides: list[str]) -> dict:
@@ -314,6 +333,8 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {counts} | {steps} | {rate} | {delay} | {r['peak_rss_mb']:.0f} | "
                      f"{m['accuracy_cm']:.2f} | {m['completeness_cm']:.2f} | {m['chamfer_l1_m']:.4f} | "
                      f"{m['precision']:.1f} | {m['recall']:.1f} | {m['f_score']:.1f} |")
+    if online["saved"] != "mesh.ply":
+        lines.append(f"\nThe node saved {online['saved']}.")
     table = "\n".join(lines)
     print(table)
     atomic.write_text(args.out / "online.md", table + "\n")
