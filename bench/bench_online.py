@@ -164,6 +164,8 @@ class Watcher:
 def run_online(seq: Path, settings: Path, out: Path, env: dict) -> dict:
     """The node on the replayed bag; its log's last status line, memory and delays."""
     out.mkdir(parents=True, exist_ok=True)
+    for stale in ("mesh.ply", "map.pt"):  # an earlier run's save would pass for this one's
+        (out / stale).unlink(missing_ok=True)
     log = open(out / "mapper.log", "w")
     node = subprocess.Popen([str(LIB / "mapper"), "--ros-args", "--params-file", str(settings),
                              "-p", f"node.output_dir:={out}", "-p", "node.status_period:=1.0"],
