@@ -73,8 +73,20 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
             if k % 10 == 9:
                 publish(good(1 + k // 10))
         sent = 1 + FUZZED + FUZZED // 10
-        run.spin_until(lambda: counts()[0] >= sent - 2 and sum(counts()[i] for i in (1, 3, 4, 5)) == counts()[0],
-                       120.0, lambda: f"the {sent} clouds to be received and processed ({counts()})")
+        # the subscription's sensor-data QoS (best effort, the last 5 kept) loses some of the
+        # clouds sent at 20 Hz when the node's executor falls behind (3-10 of 45 in some runs of
+        # one VM, none in others): what is pinned is that every cloud received is counted once,
+        # as ingested, dropped, malformed or failed, once no more arrive
+        seen = {"count": -1, "since": time.monotonic()}
+
+        def settled():
+            c = counts()
+            if c[0] != seen["count"]:
+                seen.update(count=c[0], since=time.monotonic())
+            return c[0] > 0 and (c[0] == sent or time.monotonic() - seen["since"] > 3.0) and \
+                sum(c[i] for i in (1, 3, 4, 5)) == c[0]
+        run.spin_until(settled, 120.0, lambda: f"the {sent} clouds to be received and processed ({counts()})")
+        assert counts()[0] >= sent // 2, counts()
         received, ingested, _, dropped, malformed, failed, _ = counts()
         assert ingested >= FUZZED // 10 and malformed >= FUZZED // 2, counts()
 
