@@ -86,9 +86,8 @@ def test_fuzzed_clouds_and_failing_disks_leave_the_node_mapping_and_the_old_file
             return c[0] > 0 and (c[0] == sent or time.monotonic() - seen["since"] > 3.0) and \
                 sum(c[i] for i in (1, 3, 4, 5)) == c[0]
         run.spin_until(settled, 120.0, lambda: f"the {sent} clouds to be received and processed ({counts()})")
-        assert counts()[0] >= sent // 2, counts()
         received, ingested, _, dropped, malformed, failed, _ = counts()
-        assert ingested >= FUZZED // 10 and malformed >= FUZZED // 2, counts()
+        assert received >= sent // 2 and ingested >= FUZZED // 10 and malformed >= FUZZED // 2, counts()
 
         clients = {name: node.create_client(Trigger, f"/mapper/{name}") for name in ("save_mesh", "save_map")}
         for client in clients.values():
