@@ -170,9 +170,14 @@ class MesherConfig:
     free_side_depth: float = _f(1.0, "a cell's triangles are kept only when one of its corners on the free "
                                 "side (u > 0) lies in a leaf that the last this-many metres (m) of some "
                                 "ray crossed before its hit (0: off)", min=0.0)
-    hit_distance: float = _f(0.2, "a triangle is kept only when each of its vertices lies within this "
-                             "distance (m) of the centre of a quarter-leaf cell that held a hit (0: off)",
-                             min=0.0)
+    hit_distance: float = _f(0.3, "a triangle is kept only when each of its vertices lies within this "
+                             "distance (m) of the centre of a quarter-leaf cell that held a hit, less "
+                             "where hits are dense (hit_neighbours; 0: off)", min=0.0)
+    hit_distance_dense: float = _f(0.1, "the distance (m) that hit_distance shrinks to around a hit cell "
+                                   "with hit_neighbours other hit cells within it", min=0.0)
+    hit_neighbours: int = _f(16, "a vertex may lie as far from its nearest hit cell as the radius that "
+                             "holds this many other hit cells around it, clipped to [hit_distance_dense, "
+                             "hit_distance] (0: hit_distance everywhere)", min=0)
     local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
                              min_exclusive=True)
 
@@ -271,6 +276,10 @@ class MapperConfig:
         if self.sampling.min_range >= self.sampling.max_range:
             raise ConfigError(f"sampling.min_range ({self.sampling.min_range}) must be below "
                               f"sampling.max_range ({self.sampling.max_range})")
+        m = self.mesher
+        if m.hit_neighbours and m.hit_distance_dense > m.hit_distance > 0:
+            raise ConfigError(f"mesher.hit_distance_dense ({m.hit_distance_dense}) must not exceed "
+                              f"mesher.hit_distance ({m.hit_distance})")
 
 
 def _as_float(key: str, value: Any) -> float:

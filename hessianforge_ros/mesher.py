@@ -11,9 +11,12 @@ faces). No surface is invented in unknown or unfitted space, nor behind observed
 also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``free_side_depth``
 metres of some ray crossed before its hit (deep behind a surface, where only behind-surface samples
 reach, the field may turn positive again and would give a second, inverted surface). Last, a
-triangle is kept only near measured points: each of its vertices within ``hit_distance`` of a
-quarter-leaf cell that held a hit (``octree.hit_cells_at``). Far out a ring of hits fits leaves
-metres wide on either side of it, and there the field is least constrained.
+triangle is kept only near measured points: each of its vertices close to a quarter-leaf cell
+that held a hit (``octree.hit_cells_at``). Far out a ring of hits fits leaves metres wide on either
+side of it, and there the field is least constrained. How close depends on how densely that cell's
+surroundings were hit (``hit_reach``): ``hit_distance_dense`` where every cell around is set (surface
+the scans covered, so surface farther out is the field's guess), up to ``hit_distance`` between the
+sparse rings of far or grazing surface.
 
 ``Mesher`` caches each block's mesh: ``update`` re-meshes only the blocks near the sensor (the node's
 cheap path: its cost grows with the box, not with the map), ``full_mesh`` re-meshes everything (the
@@ -112,6 +115,30 @@ def by_block(vertices: np.ndarray, faces: np.ndarray, owner: np.ndarray, keys) -
         used, local = np.unique(faces[group], return_inverse=True)
         out[keys[i]] = (vertices[used], local.reshape(-1, 3))
     return out
+
+
+def hit_cells_near(field: NeuralSDF, points: np.ndarray, distance: float) -> np.ndarray:
+    """(P,3) float64 centres (m) of the hit cells of the leaves within ``distance`` m (rounded up
+    to whole leaves) of the leaves of ``points`` (N,3) m: every hit cell within ``distance`` of a
+    point, and some farther."""
+    w = field.octree.leaf_size
+    r = int(np.ceil(distance / w))
+    own = morton.decode_array(np.unique(morton.encode_array(np.floor(points / w).astype(np.int64))))
+    steps = np.arange(-r, r + 1)
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
+    codes = np.unique(morton.encode_array((own[:, None, :] + offsets).reshape(-1, 3)))
+    return field.octree.hit_cells_at(torch.from_numpy(codes)).numpy()
+
+
+def hit_reach(tree: cKDTree, cells: np.ndarray, cfg: MesherConfig) -> np.ndarray:
+    """(C,) m: how far from each of the hit cells' centres ``cells`` (C,3) m surface is kept: the
+    radius that holds ``cfg.hit_neighbours`` other hit cells of ``tree`` around it, clipped to
+    [``hit_distance_dense``, ``hit_distance``]. Where a surface was hit densely (near, facing the
+    sensor) every quarter-leaf cell is set and the reach is the lower bound; between the rings of
+    far or grazing surface, metres of sparse hits, it grows to the upper one."""
+    k = cfg.hit_neighbours + 1  # the cell itself is its own nearest
+    radius = tree.query(cells, k=k, distance_upper_bound=cfg.hit_distance)[0][:, -1]
+    return np.clip(radius, cfg.hit_distance_dense, cfg.hit_distance)  # inf: fewer within reach
 
 
 class Mesher:
@@ -218,19 +245,19 @@ class Mesher:
         return out
 
     def _near_hits(self, field: NeuralSDF, verts: np.ndarray, faces: np.ndarray):
-        """A block's mesh (V,3) m, (F,3) without the triangles that have a vertex farther than
-        ``hit_distance`` from every hit cell's centre; None when none is left. The hit cells are
-        read from the leaves within that distance of some vertex (those around the vertices' own)."""
-        d, w = self.cfg.hit_distance, field.octree.leaf_size
-        r = int(np.ceil(d / w))
-        own = morton.decode_array(np.unique(morton.encode_array(np.floor(verts / w).astype(np.int64))))
-        steps = np.arange(-r, r + 1)
-        offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3)
-        codes = np.unique(morton.encode_array((own[:, None, :] + offsets).reshape(-1, 3)))
-        centres = field.octree.hit_cells_at(torch.from_numpy(codes)).numpy()
+        """A block's mesh (V,3) m, (F,3) without the triangles that have a vertex farther from the
+        nearest hit cell's centre than that cell's reach (``hit_reach``); None when none is left."""
+        far = self.cfg.hit_distance
+        centres = hit_cells_near(field, verts, far)
         if len(centres) == 0:
             return None
-        near = np.isfinite(cKDTree(centres).query(verts, k=1, distance_upper_bound=d)[0])
+        d, nearest = cKDTree(centres).query(verts, k=1, distance_upper_bound=far)
+        near = np.isfinite(d)
+        loose = np.flatnonzero(near & (d > self.cfg.hit_distance_dense))
+        if self.cfg.hit_neighbours and loose.size:
+            cells, inverse = np.unique(nearest[loose], return_inverse=True)
+            around = cKDTree(hit_cells_near(field, centres[cells], far))
+            near[loose] = d[loose] <= hit_reach(around, centres[cells], self.cfg)[inverse]
         faces = faces[near[faces].all(axis=1)]
         if faces.shape[0] == 0:
             return None

@@ -293,6 +293,52 @@ def test_surface_far_from_every_hit_is_not_meshed():
     assert everything.vertices[:, 0].max() > 2.5
 
 
+def hit_sheet(cfg, hits: np.ndarray):
+    """The fitted, seen sheet z = 0.011 m over |x|, |y| < 3 m, hit only at ``hits`` (N,3) m."""
+    field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
+    w = field.octree.leaf_size
+    u = (np.arange(-15, 15) + 0.5) * w
+    x, y = np.meshgrid(u, u, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel()], -1)
+    for z in (-0.5 * w, 0.5 * w):
+        fill(field, torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32)))
+    field.octree._hits.zero_()
+    field.octree.mark_hits(torch.from_numpy(hits.astype(np.float32)))
+    return field
+
+
+def test_surface_reaches_farther_past_sparse_hits_than_past_dense_ones():
+    """A sheet hit in every quarter-leaf cell at x < 0 stops about hit_distance_dense past its last
+    hits (the radius that holds 16 other hit cells there); one hit along lines 0.5 m apart (the
+    rings of far ground) is meshed between the lines, where a fixed 0.2 m leaves a strip
+    unmeshed midway, and stops hit_distance past the last line."""
+    cfg = mesher_config()
+    q = cfg.octree.leaf_size / 4  # the hit cells' edge
+    ys = (np.arange(-60, 60) + 0.5) * q
+    def on_sheet(xs):
+        x, y = np.meshgrid(xs, ys, indexing="ij")
+        return np.c_[x.ravel(), y.ravel(), np.full(x.size, 0.011)]
+    middle = lambda v: v[np.abs(v[:, 1]) < 2.0]  # away from the sheet's ends along y
+    dense = on_sheet((np.arange(-60, 0) + 0.5) * q)
+    centre = (np.floor(dense / q) + 0.5) * q  # the hit cells' centres
+    edge = centre[np.argmin(np.abs(centre[:, 0] - centre[:, 0].max()) + np.abs(centre[:, 1] - 0.5 * q))]
+    reach = np.sort(np.linalg.norm(centre - edge, axis=1))[cfg.mesher.hit_neighbours]
+    assert cfg.mesher.hit_distance_dense <= reach < 0.6 * cfg.mesher.hit_distance
+    v = middle(Mesher(cfg.mesher).full_mesh(hit_sheet(cfg, dense)).vertices)
+    along = np.hypot(reach, 0.011 - edge[2])  # in the sheet's plane, past the last cells' centres
+    assert edge[0] + along - RES < v[:, 0].max() <= edge[0] + along + 1e-6
+    lines = -(0.5 * q + 0.5 * np.arange(6))  # x of the lines, at cell centres
+    sparse = on_sheet(lines)
+    v = middle(Mesher(cfg.mesher).full_mesh(hit_sheet(cfg, sparse)).vertices)
+    cfg_fixed = type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": 0.2, "hit_neighbours": 0})
+    fixed = middle(Mesher(cfg_fixed).full_mesh(hit_sheet(cfg, sparse)).vertices)
+    between = lines[:-1] - 0.25  # midway between neighbouring lines
+    gap = lambda vs: np.abs(vs[:, 0][:, None] - between[None, :]).min(axis=0)  # per midline
+    assert (gap(v) < 0.5 * RES).all() and (gap(fixed) > 0.03).all()
+    far = np.hypot(cfg.mesher.hit_distance, 0.011 - 0.5 * q)
+    assert lines.max() + far - RES < v[:, 0].max() <= lines.max() + far + 1e-6
+
+
 def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_margin():
     """Ground 3.5 cm under the leaf face z = 0.2 m, seen 12-20 m out from 1.7 m up: the ray band
     rises under 3 cm, so the leaves above come only from the hits moved one grid step, and without
