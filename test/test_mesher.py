@@ -269,30 +269,6 @@ def test_allocated_leaves_without_training_samples_are_not_meshed():
     assert everything.vertices[:, 0].max() > 2.5
 
 
-def test_surface_far_from_every_hit_is_not_meshed():
-    """A fitted sheet whose hits lie at x < 0 only (leaves beyond come from the band, as far out
-    around a ring of hits): its surface stops ``hit_distance`` past the last hit cell's centre."""
-    cfg = mesher_config()
-    field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
-    w = field.octree.leaf_size
-    u = (np.arange(-15, 15) + 0.5) * w
-    x, y = np.meshgrid(u, u, indexing="ij")
-    pts = np.stack([x.ravel(), y.ravel()], -1)
-    for z in (-0.5 * w, 0.5 * w):
-        fill(field, torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32)))
-    field.octree._hits.zero_()
-    hits = np.c_[pts[pts[:, 0] < 0] + 0.013, np.full((pts[:, 0] < 0).sum(), 0.011)]  # off cell faces
-    field.octree.mark_hits(torch.from_numpy(hits.astype(np.float32)))
-    last = (np.floor(hits[:, 0].max() / (w / 4)) + 0.5) * (w / 4)  # the last hit cell's centre along x
-    for d in (0.15, 0.3):
-        mesh = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": d})).full_mesh(field)
-        v = mesh.vertices
-        assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
-        assert last + d - RES < v[:, 0].max() <= last + d
-    everything = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": 0.0})).full_mesh(field)
-    assert everything.vertices[:, 0].max() > 2.5
-
-
 def hit_sheet(cfg, hits: np.ndarray):
     """The fitted, seen sheet z = 0.011 m over |x|, |y| < 3 m, hit only at ``hits`` (N,3) m."""
     field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
@@ -305,6 +281,27 @@ def hit_sheet(cfg, hits: np.ndarray):
     field.octree._hits.zero_()
     field.octree.mark_hits(torch.from_numpy(hits.astype(np.float32)))
     return field
+
+
+def test_surface_far_from_every_hit_is_not_meshed():
+    """A fitted sheet whose hits lie at x < 0 only, one per leaf (leaves beyond come from the band,
+    as far out around a ring of hits; hits 0.2 m apart are sparse, so the reach is the whole
+    ``hit_distance``): its surface stops ``hit_distance`` past the last hit cell's centre."""
+    cfg = mesher_config()
+    w = cfg.octree.leaf_size
+    u = (np.arange(-15, 15) + 0.5) * w
+    x, y = np.meshgrid(u, u, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel()], -1)
+    hits = np.c_[pts[pts[:, 0] < 0] + 0.013, np.full((pts[:, 0] < 0).sum(), 0.011)]  # off cell faces
+    field = hit_sheet(cfg, hits)
+    last = (np.floor(hits[:, 0].max() / (w / 4)) + 0.5) * (w / 4)  # the last hit cell's centre along x
+    for d in (0.15, 0.3):
+        mesh = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": d})).full_mesh(field)
+        v = mesh.vertices
+        assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
+        assert last + d - RES < v[:, 0].max() <= last + d
+    everything = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "hit_distance": 0.0})).full_mesh(field)
+    assert everything.vertices[:, 0].max() > 2.5
 
 
 def test_surface_reaches_farther_past_sparse_hits_than_past_dense_ones():
