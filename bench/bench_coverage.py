@@ -52,7 +52,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from hessianforge_ros import atomic, metrics  # noqa: E402
-from hessianforge_ros.config import parse_assignments  # noqa: E402
+from hessianforge_ros.params_file import parse_assignments  # noqa: E402
 from hessianforge_ros.profiles import load_settings  # noqa: E402
 from hessianforge_ros.datasets.kitti import KittiSequence  # noqa: E402
 from hessianforge_ros.datasets.scans import open_scans  # noqa: E402

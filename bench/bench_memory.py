@@ -42,7 +42,7 @@ sys.path.insert(0, str(REPO))
 
 from bench_online import LIB, STATUS, Watcher, last_status, ros_env, stop_node, tree_rss_mb  # noqa: E402
 from hessianforge_ros import atomic  # noqa: E402
-from hessianforge_ros.config import load_config  # noqa: E402
+from hessianforge_ros.params_file import load_config  # noqa: E402
 from hessianforge_ros.profiles import PROFILES  # noqa: E402
 from hessianforge_ros.datasets.scans import Scan  # noqa: E402
 from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402

@@ -33,8 +33,8 @@ if str(REPO) not in sys.path:
 
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.profiles import PROFILES  # noqa: E402
-from hessianforge_ros.config import (ConfigError, MapperConfig, config_from_flat,  # noqa: E402
-                                     load_config, to_flat)
+from hessianforge_ros.config import ConfigError, MapperConfig, config_from_flat, to_flat  # noqa: E402
+from hessianforge_ros.params_file import load_config  # noqa: E402
 from hessianforge_ros.simulation.lidar import LidarConfig, scan  # noqa: E402
 from hessianforge_ros.simulation import make_scene  # noqa: E402
 from hessianforge_ros.simulation.street import StreetConfig  # noqa: E402

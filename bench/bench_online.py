@@ -44,7 +44,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from hessianforge_ros import atomic, metrics  # noqa: E402
-from hessianforge_ros.config import MapperConfig, config_from_flat, load_config, to_flat  # noqa: E402
+from hessianforge_ros.config import MapperConfig, config_from_flat, to_flat  # noqa: E402
+from hessianforge_ros.params_file import load_config  # noqa: E402
 from hessianforge_ros.profiles import PROFILES  # noqa: E402
 from hessianforge_ros.datasets.kitti import KittiSequence  # noqa: E402
 from hessianforge_ros.trajectory import pose_at  # noqa: E402

@@ -89,7 +89,7 @@ def quality_argv(args, variant: str, seed: int) -> list[str]:
 def read_rows(path: Path, args, variant: str, seed: int) -> dict[str, dict]:
     """{row name: its metrics} of one bench_quality run's quality.json; refused (SystemExit) when
     that run resolved other settings than this variant and seed do."""
-    from hessianforge_ros.config import parse_assignments
+    from hessianforge_ros.params_file import parse_assignments
     from hessianforge_ros.profiles import load_settings
     from quality.rows import resolved
     result = json.loads(path.read_text())

@@ -45,7 +45,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from hessianforge_ros import atomic, metrics
-from hessianforge_ros.config import parse_assignments
+from hessianforge_ros.params_file import parse_assignments
 from hessianforge_ros.profiles import load_settings
 from quality.baselines import TSDF_NOTE
 from quality.report import comparisons, fmt, json_safe, markdown, surface_table, table

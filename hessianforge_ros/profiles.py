@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from .config import ConfigError, MapperConfig, check_setting, config_from_flat, read_params
+from .config import ConfigError, MapperConfig, check_setting, config_from_flat
+from .params_file import read_params
 
 # Settings each device profile (node.profile) gives the node, beneath the user's own.
 PROFILES: dict[str, dict[str, Any]] = {

@@ -3,8 +3,8 @@ from pathlib import Path
 
 import pytest
 
-from hessianforge_ros.config import (ConfigError, MapperConfig, config_from_flat, describe, load_config,
-                                     to_flat)
+from hessianforge_ros.config import ConfigError, MapperConfig, config_from_flat, describe, to_flat
+from hessianforge_ros.params_file import load_config, parse_assignments
 
 PARAMS = Path(__file__).resolve().parents[1] / "params"
 
@@ -81,7 +81,6 @@ def test_files_without_parameters_for_this_node_are_rejected(tmp_path):
 
 
 def test_command_line_assignments_take_yaml_values_and_name_a_bad_item():
-    from hessianforge_ros.config import ConfigError, parse_assignments
     assert parse_assignments(["a.b=10", "c='off'", "d=[1, 2]", "e = x=y"]) == {
         "a.b": 10, "c": "off", "d": [1, 2], "e": "x=y"}
     for item in ("novalue", "=3"):

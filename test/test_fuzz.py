@@ -12,7 +12,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from fuzzing import fuzzed_clouds
-from hessianforge_ros.config import ConfigError, MapperConfig, load_config, to_flat
+from hessianforge_ros.config import ConfigError, MapperConfig, to_flat
+from hessianforge_ros.params_file import load_config
 from hessianforge_ros.datasets.rosbag import BagError, read_bag, read_clouds, read_odometry
 from msg_adapters.point_cloud2 import CloudError, read_cloud
 

@@ -22,8 +22,9 @@ from pathlib import Path
 
 
 from .. import atomic
-from ..config import ConfigError, describe, parse_assignments, to_flat
+from ..config import ConfigError, describe, to_flat
 from ..datasets.scans import open_scans
+from ..params_file import parse_assignments
 
 
 def parse_args(argv):

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..config import describe, parse_assignments
+from ..config import describe
+from ..params_file import parse_assignments
 
 
 def parse_args(argv):

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from hessianforge_ros.atomic import export_mesh, write_text
-from hessianforge_ros.config import parse_assignments
+from hessianforge_ros.params_file import parse_assignments
 from hessianforge_ros.datasets.kitti import Frame, write_kitti_sequence
 from hessianforge_ros.simulation.lidar import LidarConfig, scan
 from hessianforge_ros.simulation import SCENES, make_scene
