@@ -30,6 +30,8 @@ the street no scan saw do not dominate completeness, ``--jobs`` meshes at once i
 The ground truth there leaves out what lies inside the scene's solids (``metrics.inside_solids``:
 the ground under cars and buildings, a car's body under its cabin), which no ray reaches.
 Smoothness is the mean absolute curvature of the mesh at vertices where the ground truth is planar.
+Off GT is the area of each whole mesh, in the region or not, farther than 0.1 m from the ground
+truth: surface where there is none, which the region's precision sees only inside the region.
 Writes OUT/quality.md, OUT/quality.json and OUT/quality.png (meshes side by side, coloured by
 their distance to the ground truth).
 """
@@ -51,7 +53,7 @@ from quality.baselines import TSDF_NOTE
 from quality.report import comparisons, fmt, json_safe, markdown, surface_table, table
 from quality.rows import (CPU_SMALL, ORDER, ROWS, PeakRSS, load_row_mesh, make_rows, overrides,
                           previous_rows, refine_row, run_settings, simulate)
-from quality.scoring import evaluate_rows, region_samples, surface_points
+from quality.scoring import evaluate_rows, off_surface, region_samples, surface_points
 
 
 def parse_args(argv=None):
@@ -188,6 +190,9 @@ def main(argv=None) -> int:
         pts = samples[name][region.contains(samples[name])]
         err, _ = gt_tree.query(pts, k=1, workers=-1)
         panels.append((row["label"], pts, err))
+    scored = {n: meshes[n] for n in meshes if not rows[n].get("skipped")}
+    for name, result in (off_surface(scored, gt, ecfg) if scored else {}).items():
+        rows[name].update(result)
     eval_s = time.perf_counter() - t0
 
     ordered = [rows[n] for n in names]

@@ -7,12 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from quality.baselines import RayTSDF  # noqa: E402
 from quality.report import comparisons  # noqa: E402
 from quality.rows import ORDER  # noqa: E402
-from quality.scoring import surface_points  # noqa: E402
+from quality.scoring import off_surface, surface_points  # noqa: E402
 
 from hessianforge_ros.simulation import SCENES  # noqa: E402
 
@@ -97,6 +98,23 @@ def test_every_scene_is_scored_by_each_kind_of_its_surface(scene, tmp_path):
         lo, hi = parts[name].bounds
         on = points[kinds == names.index(name)]
         assert ((on >= lo - 1e-4) & (on <= hi + 1e-4)).all(), name
+
+
+def test_off_surface_counts_the_area_away_from_the_ground_truth_wherever_it_lies():
+    """A mesh that is the ground truth has no surface off it; the same with a 2 m² sheet 0.5 m
+    above the box and a 1 m² one 0.05 m above (within the threshold) has the 2 m² alone, in m²
+    and as a share of its area."""
+    from hessianforge_ros.metrics import EvalConfig
+    gt = trimesh.creation.box(extents=(4.0, 4.0, 1.0))  # top at z = 0.5
+
+    def sheet(side, z):
+        return trimesh.Trimesh([[0, 0, z], [side, 0, z], [side, side, z], [0, side, z]], [[0, 1, 2], [0, 2, 3]])
+
+    ghost = trimesh.util.concatenate([gt, sheet(np.sqrt(2.0), 1.0), sheet(1.0, 0.55)])
+    out = off_surface({"exact": gt, "ghost": ghost}, gt, EvalConfig(), samples=200_000)
+    assert out["exact"]["off_gt_m2"] < 0.02
+    assert out["ghost"]["off_gt_m2"] == pytest.approx(2.0, abs=0.1)
+    assert out["ghost"]["off_gt_pct"] == pytest.approx(100 * 2.0 / ghost.area, rel=0.05)
 
 
 def _seed_rows(vcycle, hessian):

@@ -13,7 +13,7 @@ from .rows import ABLATION, AIM_F_MARGIN, BASELINE_SETTINGS, ROWS
 COLUMNS = [("accuracy_cm", "Acc. (cm)", 2), ("completeness_cm", "Comp. (cm)", 2),
            ("chamfer_l1_m", "Chamfer-L1 (m)", 4), ("precision", "Prec. (%)", 1),
            ("recall", "Rec. (%)", 1), ("f_score", "F (%)", 1),
-           ("smoothness", "Smooth. (1/m)", 3), ("time_s", "Time (s)", 1),
+           ("smoothness", "Smooth. (1/m)", 3), ("off_gt_m2", "Off GT (m²)", 0), ("time_s", "Time (s)", 1),
            ("peak_mb", "Peak mem (MB)", 0)]
 
 
@@ -122,7 +122,9 @@ def markdown(args, resolution: float, region, hidden_pct: float, ecfg, text: str
              f"solids, which no ray reaches ({hidden_pct:.1f} % of it: surface one part of the scene has "
              f"inside another, such as the ground under a car); F-score threshold {ecfg.threshold} m. "
              "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
-             "(lower is smoother). Time: wall time of the row; peak memory: peak resident memory of "
+             "(lower is smoother). Off GT: the area of the whole mesh, inside the region or not, that lies "
+             f"farther than {ecfg.threshold} m from the ground truth (surface where there is none). "
+             "Time: wall time of the row; peak memory: peak resident memory of "
              "the row's own process" + (f" ({args.jobs} rows ran at once, sharing the CPU)" if args.jobs > 1 else "")
              + ".", "",
              "Row 5 is a ray-based projective TSDF written with numpy on the LiDAR rays at the "

@@ -1,5 +1,6 @@
-"""Scoring the rows: the common region, the metrics of every mesh in worker processes, and the
-metrics per kind of surface of the simulated scene.
+"""Scoring the rows: the common region, the metrics of every mesh in worker processes, the
+metrics per kind of surface of the simulated scene, and the surface each whole mesh has where the
+GT has none.
 """
 from __future__ import annotations
 
@@ -27,10 +28,10 @@ def crop_mesh(mesh: trimesh.Trimesh, region) -> trimesh.Trimesh:
 
 
 def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
-                   batch: int = 2_000_000) -> tuple[np.ndarray, float]:
+                   batch: int = 2_000_000, hidden_out: bool = True) -> tuple[np.ndarray, float]:
     """Points sampled uniformly by area on the GT, kept inside ``region`` where no solid of the
     scene covers them (``metrics.inside_solids``: the ground under a car, a car's body under its
-    cabin), and the share (%) of the region's points so dropped.
+    cabin; all of them when not ``hidden_out``), and the share (%) of the region's points so dropped.
 
     The density is 1.5 points per ``spacing``^2 (the metrics' down-sampling voxel), over the whole
     GT; sampling runs in batches so that only the points inside the region are held.
@@ -41,13 +42,34 @@ def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
         n = min(batch, total - done)
         pts, faces = metrics.sample_surface(gt, n, seed=seed + 1000 * k)
         keep = region.contains(pts)
-        covered = metrics.inside_solids(gt, pts[keep], faces[keep])
+        covered = (metrics.inside_solids(gt, pts[keep], faces[keep]) if hidden_out
+                   else np.zeros(int(keep.sum()), dtype=bool))
         kept.append(pts[keep][~covered])
         inside += int(keep.sum())
         hidden += int(covered.sum())
         done += n
         k += 1
     return np.vstack(kept), 100.0 * hidden / max(inside, 1)
+
+
+def off_surface(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, ecfg, samples: int = 2_000_000,
+                seed: int = 0) -> dict[str, dict]:
+    """Of each whole mesh, not cropped to the common region: the area (m²) and share (%) of it that
+    lies farther than ``ecfg.threshold`` from the GT, wherever it lies (surface where there is
+    none: what the region's precision cannot see beyond the region). ``samples`` points on each
+    mesh; the GT is sampled as for the metrics, inside the voxels within the threshold of any of
+    them, so that every GT point within the threshold of a mesh point is held. Returns {name:
+    {"off_gt_m2", "off_gt_pct"}}."""
+    points = {name: metrics.sample_mesh(mesh, samples, seed=seed) for name, mesh in meshes.items()}
+    near = metrics.common_region([np.vstack(list(points.values()))], margin=ecfg.threshold)
+    gt_points, _ = region_samples(gt, near, ecfg.down_sample, seed=seed + 7, hidden_out=False)
+    tree = cKDTree(gt_points)
+    out = {}
+    for name, pts in points.items():
+        d, _ = tree.query(pts, k=1, distance_upper_bound=2 * ecfg.threshold, workers=-1)
+        share = float(np.mean(d > ecfg.threshold))
+        out[name] = {"off_gt_m2": share * float(meshes[name].area), "off_gt_pct": 100.0 * share}
+    return out
 
 
 def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,
