@@ -82,7 +82,7 @@ bench: build
 bench-online: build
 	$(IN_ENV) python bench/bench_online.py --out out/bench_online
 
-# The README's quality table (~27 min on 2 cores: two rows at a time, one core each); bench_quality.py --help for full-size runs.
+# The README's quality table (~35 min on 2 cores: two rows at a time, one core each); bench_quality.py --help for full-size runs.
 bench-quality: build $(BENCH_STAMP)
 	$(IN_ENV) python bench/bench_quality.py --out out/bench_quality --frames 100 --columns 1024 \
 	  --params params/offline_cpu.yaml --jobs 2
