@@ -32,6 +32,10 @@ the ground under cars and buildings, a car's body under its cabin), which no ray
 Smoothness is the mean absolute curvature of the mesh at vertices where the ground truth is planar.
 Off GT is the area of each whole mesh, in the region or not, farther than 0.1 m from the ground
 truth: surface where there is none, which the region's precision sees only inside the region.
+The whole mesh is also scored as a user gets it, against no other method's cover: its precision
+(the share of it within 0.1 m of the ground truth, wherever it lies: 100 % less Off GT's share)
+and its recall of the *observed* ground truth (inside the 0.25 m voxels that hold a hit of the
+scans, the hidden part left out), and the F of the two (``F whole``).
 Writes OUT/quality.md, OUT/quality.json and OUT/quality.png (meshes side by side, coloured by
 their distance to the ground truth).
 """
@@ -53,7 +57,8 @@ from quality.baselines import TSDF_NOTE
 from quality.report import comparisons, fmt, json_safe, markdown, surface_table, table
 from quality.rows import (CPU_SMALL, ORDER, ROWS, PeakRSS, load_row_mesh, make_rows, overrides,
                           previous_rows, refine_row, run_settings, simulate)
-from quality.scoring import evaluate_rows, off_surface, region_samples, surface_points
+from quality.scoring import (evaluate_rows, observed_region, observed_rows, off_surface, region_samples,
+                             surface_points, whole_f)
 
 
 def parse_args(argv=None):
@@ -193,6 +198,14 @@ def main(argv=None) -> int:
     scored = {n: meshes[n] for n in meshes if not rows[n].get("skipped")}
     for name, result in (off_surface(scored, gt, ecfg) if scored else {}).items():
         rows[name].update(result)
+    observed = observed_region(sim_dir, args.frames)
+    print(f"observed region: {len(observed.codes)} voxels holding a hit "
+          f"(~{len(observed.codes) * observed.voxel**2:.0f} m^2 of surface)", flush=True)
+    seen, observed_hidden_pct = observed_rows(scored, gt, observed, ecfg, args) if scored else ({}, 0.0)
+    for name, result in seen.items():
+        row = rows[name]
+        row.update(result, whole_precision=100.0 - row["off_gt_pct"])
+        row["whole_f"] = whole_f(row["whole_precision"], row["observed_recall"])
     eval_s = time.perf_counter() - t0
 
     ordered = [rows[n] for n in names]
@@ -229,7 +242,8 @@ def main(argv=None) -> int:
                 "columns": args.columns, **run_settings(args, cfg),
                 "cpu_small_overrides": CPU_SMALL if args.cpu_small else [], "eval": ecfg.to_dict(),
                 "common_region_voxel_m": region.voxel, "common_region_voxels": int(len(region.codes)),
-                "gt_hidden_pct": hidden_pct}
+                "gt_hidden_pct": hidden_pct, "observed_region_voxels": int(len(observed.codes)),
+                "observed_gt_hidden_pct": observed_hidden_pct}
     md = markdown(args, cfg.mesher.resolution, region, hidden_pct, ecfg, text, lines + skipped, surface_text,
                   (sim_s, eval_s, total_s))
     result = {"settings": settings, "rows": [json_safe(r) for r in ordered],

@@ -13,8 +13,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from quality.baselines import RayTSDF  # noqa: E402
 from quality.report import comparisons  # noqa: E402
 from quality.rows import ORDER  # noqa: E402
-from quality.scoring import off_surface, surface_points  # noqa: E402
+from quality.scoring import observed_row, off_surface, region_samples, surface_points, whole_f  # noqa: E402
 
+from hessianforge_ros import metrics  # noqa: E402
 from hessianforge_ros.simulation import SCENES  # noqa: E402
 
 
@@ -73,6 +74,57 @@ def test_every_target_gets_a_verdict_the_unmet_ones_included():
     by_what = {c["what"].split(":")[0]: c["met"] for c in comparisons(rows)}
     assert by_what["full method vs the best baseline (screened Poisson (Open3D))"]  # 96.5 >= 94 + 2
     assert not by_what["full method vs the smoothest baseline (screened Poisson (Open3D))"]
+
+
+def test_the_whole_mesh_f_is_judged_against_the_best_baseline_by_its_own_figure():
+    """F whole picks its own best baseline (the TSDF here, Poisson by the region's F)."""
+    rows = {"refine": _row(0.027, 93.0), "tsdf": _row(0.03, 92.0), "poisson": _row(0.02, 94.0)}
+    for name, value in (("refine", 95.5), ("tsdf", 93.0), ("poisson", 90.0)):
+        rows[name]["whole_f"] = value
+    by_what = {c["what"].split(":")[0]: c for c in comparisons(rows)}
+    assert not by_what["full method vs the best baseline (screened Poisson (Open3D))"]["met"]
+    judged = [c for c in comparisons(rows) if "F whole" in c["what"]]
+    assert len(judged) == 1 and "TSDF" in judged[0]["what"]
+    assert judged[0]["met"] and judged[0]["before"] == 93.0  # 95.5 >= 93 + 2
+    rows["refine"]["whole_f"] = 94.9
+    assert not [c for c in comparisons(rows) if "F whole" in c["what"]][0]["met"]
+    assert whole_f(100.0, 50.0) == pytest.approx(200.0 / 3) and whole_f(0.0, 0.0) == 0.0
+
+
+def _sheet(x0, x1, y0, y1, z=0.0, edge=None):
+    """A rectangle at height z of two triangles, or of triangles with edges up to ``edge`` (m)."""
+    vertices, faces = [[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], [[0, 1, 2], [0, 2, 3]]
+    if edge is not None:
+        vertices, faces = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=edge)
+    return trimesh.Trimesh(vertices, faces)
+
+
+def test_region_samples_keep_the_density_of_the_whole_ground_truth_on_a_small_part_of_it():
+    """A 200 m ground of two triangles, a 2 m x 2 m region on it: the samples (only the faces
+    near the region are sampled) have the metrics' 1.5 points per 2 cm voxel, all inside."""
+    gt = _sheet(-100.0, 100.0, -100.0, 100.0)
+    patch = np.stack(np.meshgrid(np.linspace(10.1, 11.9, 40), np.linspace(-4.9, -3.1, 40), [0.0]), -1).reshape(-1, 3)
+    region = metrics.common_region([patch])
+    points, hidden = region_samples(gt, region, 0.02, seed=0)
+    inside = region.contains(np.stack(np.meshgrid(np.linspace(9, 13, 801), np.linspace(-6, -2, 801), [0.0]),
+                                      -1).reshape(-1, 3)).mean() * 16.0  # the region's area on the ground, m²
+    assert hidden == 0.0 and region.contains(points).all()
+    assert len(points) == pytest.approx(1.5 * inside / 0.02**2, rel=0.03)
+
+
+def test_observed_recall_is_the_share_of_the_observed_ground_truth_a_mesh_has():
+    """Ground observed over 10 m x 4 m; a mesh of its left half (small faces, as a mesher's)
+    recalls half of it, at full precision inside the region; a mesh away from it recalls none."""
+    from hessianforge_ros.metrics import EvalConfig
+    gt = _sheet(-20.0, 20.0, -20.0, 20.0)
+    hits = np.stack(np.meshgrid(np.arange(-5, 5, 0.1), np.arange(-2, 2, 0.1), [0.0]), -1).reshape(-1, 3)
+    region = metrics.common_region([hits])
+    cfg = EvalConfig()
+    points, _ = region_samples(gt, region, cfg.down_sample, seed=1)
+    half = observed_row(_sheet(-20.0, 0.0, -20.0, 20.0, edge=0.5), points, region, cfg, 100_000)
+    assert half["observed_recall"] == pytest.approx(100.0 * np.mean(points[:, 0] < cfg.threshold), abs=1.5)
+    assert half["observed_precision"] > 99.0
+    assert observed_row(_sheet(30.0, 31.0, 0.0, 1.0), points, region, cfg, 10_000)["observed_recall"] == 0.0
 
 
 @pytest.mark.parametrize("missing", ["tsdf", "refine"])

@@ -13,7 +13,9 @@ from .rows import ABLATION, AIM_F_MARGIN, BASELINE_SETTINGS, ROWS
 COLUMNS = [("accuracy_cm", "Acc. (cm)", 2), ("completeness_cm", "Comp. (cm)", 2),
            ("chamfer_l1_m", "Chamfer-L1 (m)", 4), ("precision", "Prec. (%)", 1),
            ("recall", "Rec. (%)", 1), ("f_score", "F (%)", 1),
-           ("smoothness", "Smooth. (1/m)", 3), ("off_gt_m2", "Off GT (m²)", 0), ("time_s", "Time (s)", 1),
+           ("smoothness", "Smooth. (1/m)", 3), ("off_gt_m2", "Off GT (m²)", 0),
+           ("whole_precision", "Whole prec. (%)", 1), ("observed_recall", "Obs. rec. (%)", 1),
+           ("whole_f", "F whole (%)", 1), ("time_s", "Time (s)", 1),
            ("peak_mb", "Peak mem (MB)", 0)]
 
 
@@ -59,7 +61,7 @@ def surface_table(rows: list[dict]) -> str:
 def comparisons(rows: dict[str, dict]) -> list[dict]:
     """The issue's targets, each {what, before, after, met, verdict}: every ablation row lowers
     Chamfer-L1; the full method's F-score is at least the TSDF's, and aims at AIM_F_MARGIN points
-    above the best baseline's; its flat ground is smoother than every baseline's. ``rows`` holds
+    above the best baseline's, in the common region and as F whole; its flat ground is smoother than every baseline's. ``rows`` holds
     the rows that were made (not skipped)."""
     out = []
 
@@ -82,6 +84,12 @@ def comparisons(rows: dict[str, dict]) -> list[dict]:
     add(f"full method vs the best baseline ({ROWS[best]}): F-score, aim +{AIM_F_MARGIN:g} points",
         rows[best]["f_score"], full["f_score"], full["f_score"] >= rows[best]["f_score"] + AIM_F_MARGIN,
         ("aim met", "aim NOT met"))
+    judged = [n for n in baselines if finite(rows[n].get("whole_f"))]
+    if judged and finite(full.get("whole_f")):
+        best = max(judged, key=lambda n: rows[n]["whole_f"])
+        add(f"full method vs the best baseline ({ROWS[best]}): F whole, aim +{AIM_F_MARGIN:g} points",
+            rows[best]["whole_f"], full["whole_f"], full["whole_f"] >= rows[best]["whole_f"] + AIM_F_MARGIN,
+            ("aim met", "aim NOT met"))
     curved = [n for n in baselines if finite(rows[n].get("smoothness"))]
     if curved and finite(full.get("smoothness")):
         smoothest = min(curved, key=lambda n: rows[n]["smoothness"])
@@ -124,6 +132,10 @@ def markdown(args, resolution: float, region, hidden_pct: float, ecfg, text: str
              "Smoothness: mean absolute mean curvature at mesh vertices where the ground truth is planar "
              "(lower is smoother). Off GT: the area of the whole mesh, inside the region or not, that lies "
              f"farther than {ecfg.threshold} m from the ground truth (surface where there is none). "
+             "Whole prec.: the share of the whole mesh within the threshold of the ground truth; Obs. rec.: "
+             "its recall of the ground truth inside the 0.25 m voxels that hold a hit of the scans (the "
+             "region the scans observed, the same for every row, hidden ground truth left out); F whole: "
+             "the F-score of the two, the mesh as a user gets it. "
              "Time: wall time of the row; peak memory: peak resident memory of "
              "the row's own process" + (f" ({args.jobs} rows ran at once, sharing the CPU)" if args.jobs > 1 else "")
              + ".", "",

@@ -27,22 +27,44 @@ def crop_mesh(mesh: trimesh.Trimesh, region) -> trimesh.Trimesh:
     return out
 
 
+def faces_near(gt: trimesh.Trimesh, region, edge: float = 1.0) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """``gt`` with its faces cut to edges of at most ``edge`` (m), and the ``(F,)`` indices of
+    those that may hold a point of ``region`` (their centroid within ``edge`` plus a voxel's
+    half-diagonal plus the region's margin of one of its voxels' centres): sampling only them
+    gives the region the same points per m² as sampling the whole GT, and costs the region's
+    area instead of the GT's."""
+    vertices, faces = trimesh.remesh.subdivide_to_size(np.asarray(gt.vertices), np.asarray(gt.faces),
+                                                       max_edge=edge)
+    fine = trimesh.Trimesh(vertices, faces, process=False)
+    if len(region.codes) == 0:
+        return fine, np.zeros(0, dtype=np.int64)
+    centres = (region.layout.unpack(region.codes) + 0.5) * region.voxel
+    reach = edge + region.voxel * math.sqrt(3) / 2 + region.margin
+    d, _ = cKDTree(centres).query(fine.triangles_center, k=1, distance_upper_bound=reach, workers=-1)
+    return fine, np.flatnonzero(np.isfinite(d))
+
+
 def region_samples(gt: trimesh.Trimesh, region, spacing: float, seed: int,
                    batch: int = 2_000_000, hidden_out: bool = True) -> tuple[np.ndarray, float]:
     """Points sampled uniformly by area on the GT, kept inside ``region`` where no solid of the
     scene covers them (``metrics.inside_solids``: the ground under a car, a car's body under its
     cabin; all of them when not ``hidden_out``), and the share (%) of the region's points so dropped.
 
-    The density is 1.5 points per ``spacing``^2 (the metrics' down-sampling voxel), over the whole
-    GT; sampling runs in batches so that only the points inside the region are held.
+    The density is 1.5 points per ``spacing``^2 (the metrics' down-sampling voxel), on the GT's
+    faces that reach the region (:func:`faces_near`); sampling runs in batches so that only the
+    points inside the region are held.
     """
-    total = int(math.ceil(1.5 * gt.area / spacing**2))
+    fine, near = faces_near(gt, region)
+    if len(near) == 0:
+        return np.zeros((0, 3)), 0.0
+    part = trimesh.Trimesh(fine.vertices, fine.faces[near], process=False)
+    total = int(math.ceil(1.5 * part.area / spacing**2))
     kept, done, k, inside, hidden = [], 0, 0, 0, 0
     while done < total:
         n = min(batch, total - done)
-        pts, faces = metrics.sample_surface(gt, n, seed=seed + 1000 * k)
+        pts, faces = metrics.sample_surface(part, n, seed=seed + 1000 * k)
         keep = region.contains(pts)
-        covered = (metrics.inside_solids(gt, pts[keep], faces[keep]) if hidden_out
+        covered = (metrics.inside_solids(fine, pts[keep], near[faces[keep]]) if hidden_out
                    else np.zeros(int(keep.sum()), dtype=bool))
         kept.append(pts[keep][~covered])
         inside += int(keep.sum())
@@ -72,6 +94,20 @@ def off_surface(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, ecfg, s
     return out
 
 
+def region_metrics(mesh: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg, eval_samples: int):
+    """The metrics of ``mesh`` cropped to ``region`` against ``gt_points`` (G,3), the GT's samples
+    inside it: ``(metrics dict, prediction points (P,3), GT points kept (G',3), their distances
+    (P,) and (G',), the number of points sampled on the cropped mesh)``; raises ValueError when a
+    side has no point."""
+    cropped = crop_mesh(mesh, region)
+    n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
+    mcfg = dataclasses.replace(ecfg, samples=n_samples)
+    pred_points, gt_kept = metrics.prepare_points(cropped, gt_points, mcfg, region)
+    d_pred, d_gt = metrics.nearest_distances(pred_points, gt_kept)
+    result = metrics.metrics_from_distances(d_pred, d_gt, mcfg).to_dict()
+    return result, pred_points, gt_kept, d_pred, d_gt, n_samples
+
+
 def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg,
                  eval_samples: int, surfaces: tuple | None = None) -> dict:
     """Score a row's ``mesh`` inside the common ``region`` (run in a worker process).
@@ -83,22 +119,51 @@ def evaluate_row(mesh: trimesh.Trimesh, gt: trimesh.Trimesh, gt_points: np.ndarr
     ``by_surface``: {kind: {gt_share, accuracy_cm, completeness_cm, precision, recall}}), or
     ``{"reason": ...}`` when the evaluation fails.
     """
-    cropped = crop_mesh(mesh, region)
-    n_samples = max(eval_samples, int(math.ceil(1.5 * cropped.area / ecfg.down_sample**2)))
-    mcfg = dataclasses.replace(ecfg, samples=n_samples)
     try:
-        pred_points, gt_kept = metrics.prepare_points(cropped, gt_points, mcfg, region)
-        d_pred, d_gt = metrics.nearest_distances(pred_points, gt_kept)
-        result = metrics.metrics_from_distances(d_pred, d_gt, mcfg).to_dict()
+        result, pred_points, gt_kept, d_pred, d_gt, n_samples = region_metrics(
+            mesh, gt_points, region, ecfg, eval_samples)
     except ValueError as exc:
         return {"reason": str(exc)}
     if surfaces is not None:
-        result["by_surface"] = by_surface(pred_points, gt_kept, d_pred, d_gt, surfaces, mcfg)
+        result["by_surface"] = by_surface(pred_points, gt_kept, d_pred, d_gt, surfaces,
+                                          dataclasses.replace(ecfg, samples=n_samples))
     verts = np.asarray(mesh.vertices)
     flat = metrics.flat_region_mask(verts, gt) & region.contains(verts)
     result.update(eval_samples=n_samples, smoothness=metrics.mean_abs_curvature(mesh, flat),
                   flat_vertices=int(flat.sum()))
     return result
+
+
+def observed_region(sim_dir: Path, frames: int, voxel: float = 0.25):
+    """The region the scans observed: the ``voxel`` (m) voxels that hold a hit of the first
+    ``frames`` scans of the simulation in ``sim_dir`` (world frame), with the metrics' margin. It
+    does not depend on any mesh, so scores in it do not change with the rows compared."""
+    from hessianforge_ros.datasets.kitti import KittiSequence
+    seq = KittiSequence(sim_dir)
+    hits = []
+    for i in range(min(frames, len(seq))):
+        frame = seq[i]
+        pts = frame.points[np.isfinite(frame.points).all(axis=1)].astype(np.float64)
+        hits.append(pts @ frame.pose[:3, :3].T + frame.pose[:3, 3])
+    return metrics.common_region([np.concatenate(hits)], voxel=voxel)
+
+
+def observed_row(mesh: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg, eval_samples: int) -> dict:
+    """Recall and precision (%) of the whole ``mesh`` inside the observed ``region`` against the
+    observed GT's points (run in a worker process): ``{"observed_recall", "observed_precision"}``,
+    recall 0 when no part of the mesh lies in the region."""
+    try:
+        result = region_metrics(mesh, gt_points, region, ecfg, eval_samples)[0]
+    except ValueError:
+        return {"observed_recall": 0.0, "observed_precision": float("nan")}
+    return {"observed_recall": result["recall"], "observed_precision": result["precision"]}
+
+
+def whole_f(whole_precision: float, observed_recall: float) -> float:
+    """F (%) of the mesh a user gets: the harmonic mean of the whole mesh's precision (its share
+    within the threshold of the GT, wherever it lies) and its recall of the observed GT."""
+    total = whole_precision + observed_recall
+    return 2.0 * whole_precision * observed_recall / total if total > 0 else 0.0
 
 
 def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -145,18 +210,31 @@ def by_surface(pred_points: np.ndarray, gt_points: np.ndarray, d_pred: np.ndarra
     return out
 
 
-def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, gt_points: np.ndarray,
-                  region, ecfg, args, surfaces=None) -> dict[str, dict]:
-    """:func:`evaluate_row` for each of the rows' ``meshes``, ``args.jobs`` at a time in worker
+def in_workers(fn, meshes: dict[str, trimesh.Trimesh], jobs: int, *args) -> dict[str, dict]:
+    """``fn(mesh, *args)`` for each of the rows' ``meshes``, ``jobs`` at a time in worker
     processes (a 4M-face mesh pickles in well under a second; reading its PLY again takes
     seconds); results in the order of ``meshes``."""
     ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
-        futures = {name: pool.submit(evaluate_row, mesh, gt, gt_points, region, ecfg, args.eval_samples,
-                                     surfaces)
-                   for name, mesh in meshes.items()}
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        futures = {name: pool.submit(fn, mesh, *args) for name, mesh in meshes.items()}
         results = {}
         for name, future in futures.items():
             results[name] = future.result()
             print(f"row {name}: evaluated", flush=True)
     return results
+
+
+def evaluate_rows(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, gt_points: np.ndarray,
+                  region, ecfg, args, surfaces=None) -> dict[str, dict]:
+    """:func:`evaluate_row` for each of the rows' ``meshes``, ``args.jobs`` at a time."""
+    return in_workers(evaluate_row, meshes, args.jobs, gt, gt_points, region, ecfg, args.eval_samples,
+                      surfaces)
+
+
+def observed_rows(meshes: dict[str, trimesh.Trimesh], gt: trimesh.Trimesh, region, ecfg, args,
+                  seed: int = 0) -> tuple[dict[str, dict], float]:
+    """:func:`observed_row` for each of the rows' ``meshes`` against the GT sampled inside the
+    observed ``region`` (the hidden GT left out), ``args.jobs`` at a time; and the share (%) of
+    the region's GT points left out as hidden."""
+    gt_points, hidden_pct = region_samples(gt, region, ecfg.down_sample, seed=seed + 11)
+    return in_workers(observed_row, meshes, args.jobs, gt_points, region, ecfg, args.eval_samples), hidden_pct
