@@ -88,7 +88,8 @@ bench-quality: build $(BENCH_STAMP)
 	  --params params/offline_cpu.yaml --jobs 2
 
 # Every row of the quality table on each simulated scene (street, square, hills), at the settings of
-# QUALITY_PARAMS (offline_cpu.yaml: 27-54 min a scene on 2 cores; params/demo.yaml: the node's CPU settings, 18-24 min).
+# QUALITY_PARAMS (offline_cpu.yaml: 27-54 min a scene on 2 cores; params/demo.yaml: the node's CPU settings,
+# 25-40 min). Scoring four meshes takes 15-30 min of that, most of it the observed region of F whole.
 SCENES ?= street square hills
 QUALITY_PARAMS ?= params/offline_cpu.yaml
 bench-scenes: build $(BENCH_STAMP)
