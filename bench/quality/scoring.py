@@ -138,14 +138,9 @@ def observed_region(sim_dir: Path, frames: int, voxel: float = 0.25):
     """The region the scans observed: the ``voxel`` (m) voxels that hold a hit of the first
     ``frames`` scans of the simulation in ``sim_dir`` (world frame), with the metrics' margin. It
     does not depend on any mesh, so scores in it do not change with the rows compared."""
-    from hessianforge_ros.datasets.kitti import KittiSequence
-    seq = KittiSequence(sim_dir)
-    hits = []
-    for i in range(min(frames, len(seq))):
-        frame = seq[i]
-        pts = frame.points[np.isfinite(frame.points).all(axis=1)].astype(np.float64)
-        hits.append(pts @ frame.pose[:3, :3].T + frame.pose[:3, 3])
-    return metrics.common_region([np.concatenate(hits)], voxel=voxel)
+    from .baselines import world_scans
+    hits = np.concatenate([points for points, _ in world_scans(sim_dir, frames)])
+    return metrics.common_region([hits[np.isfinite(hits).all(axis=1)]], voxel=voxel)
 
 
 def observed_row(mesh: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg, eval_samples: int) -> dict:
