@@ -79,7 +79,8 @@ class SamplingConfig:
                                  "ray, so they reach sigma off the surface, at most this many sigma",
                                  min=1.0)
     min_range: float = _f(1.5, "hits closer than this are ignored (m)", min=0.0)
-    max_range: float = _f(60.0, "hits farther than this are ignored (m)", min=0.0, min_exclusive=True)
+    # 80 m, not 60: on open scenes the last 20 m hold much of what the scans observed (docs/scenes.md)
+    max_range: float = _f(80.0, "hits farther than this are ignored (m)", min=0.0, min_exclusive=True)
 
 
 @dataclass
@@ -143,9 +144,10 @@ class MesherConfig:
     min_component_faces: int = _f(50, "connected components with fewer faces are dropped", min=0)
     min_leaf_samples: int = _f(1, "a cell is meshed only when every leaf it overlaps counted at "
                                   "least this many training samples (0: any allocated leaf)", min=0)
-    free_side_depth: float = _f(1.0, "a cell's triangles are kept only when one of its corners on the free "
+    free_side_depth: float = _f(0.0, "a cell's triangles are kept only when one of its corners on the free "
                                 "side (u > 0) lies in a leaf that the last this-many metres (m) of some "
-                                "ray crossed before its hit (0: off)", min=0.0)
+                                "ray crossed before its hit (0: off; the hit rule removes the ghost "
+                                "layers it was made for)", min=0.0)
     hit_distance: float = _f(0.3, "a triangle is kept only when each of its vertices lies within this "
                              "distance (m) of the centre of a quarter-leaf cell that held a hit, less "
                              "where hits are dense (hit_neighbours; 0: off)", min=0.0)

@@ -226,7 +226,13 @@ class Mapper:
             raise ConfigError(f"{', '.join(other)}: only mesher.* and refine.* settings apply to a "
                               f"saved map's mesh")
         if overrides:
-            self.cfg = config_from_flat({**to_flat(self.cfg), **overrides})
+            cfg = config_from_flat({**to_flat(self.cfg), **overrides})
+            recorded, asked = self.cfg.mesher.free_side_depth, cfg.mesher.free_side_depth
+            if asked > recorded:
+                raise ConfigError(f"mesher.free_side_depth: {asked:g} m is more than the {recorded:g} m "
+                                  f"this map was made with; its leaves are marked seen free only that "
+                                  f"far before each hit (it may be lowered, or 0 to turn the rule off)")
+            self.cfg = cfg
             with self._mesh_lock:
                 self.mesher, self._display = Mesher(self.cfg.mesher), None
 

@@ -299,9 +299,21 @@ class RegionalField:
         return seen
 
     def hit_cells_at(self, codes: torch.Tensor) -> torch.Tensor:
+        """As ``FeatureOctree.hit_cells_at``, in its order (by the leaves' place in ``codes``,
+        distinct): the mesher's hit rule breaks ties between equally near cells by that order,
+        so that a map meshes alike with regions swapped out or not."""
         centres = ((morton.decode(codes).double() + 0.5) * self.leaf_size).float()
-        parts = [field.octree.hit_cells_at(codes[idx]) for field, idx in self._by_region(centres)]
-        return torch.cat(parts) if parts else torch.zeros(0, 3, dtype=torch.float64)
+        groups = self._by_region(centres)
+        parts = [field.octree.hit_cells_at(codes[idx]) for field, idx in groups]
+        if not parts:
+            return torch.zeros(0, 3, dtype=torch.float64)
+        cells = torch.cat(parts)
+        if len(groups) > 1:
+            leaf = morton.encode(torch.floor(cells / self.leaf_size).long())
+            order = torch.argsort(codes)
+            place = order[torch.searchsorted(codes[order], leaf)]
+            cells = cells[torch.argsort(place, stable=True)]
+        return cells
 
     def query(self, points: torch.Tensor, chunk: int = 262144):
         sdf = torch.full((points.shape[0],), float("nan"))

@@ -55,7 +55,7 @@ def test_yaml_quirks_are_read_as_meant(tmp_path):
     ("decoder: {kind: mlp}", "decoder.kind: 'mlp' is not one of"),
     ("refine: {enabled: 1}", "refine.enabled: expected true or false"),
     ("trainer: {learning_rate: fast}", "trainer.learning_rate: expected a number, got 'fast'"),
-    ("sampling: {min_range: 70.0}", "sampling.min_range (70.0) must be below sampling.max_range"),
+    ("sampling: {min_range: 90.0}", "sampling.min_range (90.0) must be below sampling.max_range"),
     ("node: {base_to_sensor: [0, 0, 1]}", "node.base_to_sensor: expected a list of 6 finite numbers"),
     ("node: {base_to_sensor: [0, 0, 1, 0, 0, .nan]}", "node.base_to_sensor: expected a list of 6 finite"),
     ("node: {base_to_sensor: base_link}", "node.base_to_sensor: expected a list of 6 finite numbers"),

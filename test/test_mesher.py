@@ -339,41 +339,76 @@ def test_surface_reaches_farther_past_sparse_hits_than_past_dense_ones():
 def test_ground_at_grazing_incidence_under_a_leaf_face_is_meshed_with_the_band_margin():
     """Ground 3.5 cm under the leaf face z = 0.2 m, seen 12-20 m out from 1.7 m up: the ray band
     rises under 3 cm, so the leaves above come only from the hits moved one grid step, and without
-    them no marching-cubes cell across the face (top corners at z = 0.2) can be meshed."""
+    them the free-side rule (on here) finds no marching-cubes cell across the face (top corners at
+    z = 0.2) with a free corner seen. Without that rule (the default) the ground is meshed all the same:
+    corners on the face of the mapped region take the field's value from below."""
     z0 = 0.165
-    cfg = mesher_config()
+    cfg = mesher_config(**{"mesher.free_side_depth": 1.0})
     r, a = np.meshgrid(np.arange(12.0, 20.0, 0.1), np.deg2rad(np.arange(-20.0, 20.0, 0.25)), indexing="ij")
     hits = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3)
     origin = np.array([0.0, 0.0, z0 + 1.7])
 
-    def mesh_with(margin):
-        field = ExactField(cfg, fn=lambda p: p[:, 2] - z0)
-        band, _ = scan_leaves(hits, origin, field.octree.leaf_size, cfg.sampling.surface_sigma, 0.0, margin)
+    def mesh_with(margin, c=cfg):
+        field = ExactField(c, fn=lambda p: p[:, 2] - z0)
+        band, _ = scan_leaves(hits, origin, field.octree.leaf_size, c.sampling.surface_sigma, 0.0, margin)
         fill(field, leaf_centres(field, band))
-        return Mesher(cfg.mesher).full_mesh(field)
+        return Mesher(c.mesher).full_mesh(field)
 
     assert len(mesh_with(0.0).faces) == 0
-    mesh = mesh_with(RES)
-    assert np.abs(mesh.vertices[:, 2] - z0).max() < 1e-3
     inner = hits[(r.ravel() > 13.0) & (r.ravel() < 19.0) & (np.abs(a.ravel()) < np.deg2rad(18.0))]
-    d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
-    assert np.mean(d < 0.1) > 0.99
+    for mesh in (mesh_with(RES), mesh_with(0.0, mesher_config())):
+        assert np.abs(mesh.vertices[:, 2] - z0).max() < 1e-3
+        d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
+        assert np.mean(d < 0.1) > 0.99
 
 
-def test_a_field_turning_positive_again_behind_the_ground_is_not_meshed_there():
-    """Behind the ground, deeper than the surface samples' band, the field turns positive again (a
-    ghost layer 30 cm down, as the trained field does under the street's sidewalks): its cells
-    have their free side in leaves no ray crossed, and only the ground is meshed."""
-    z0 = 0.111
-    cfg = mesher_config()
+GHOST_Z0 = 0.111  # the ground's height (m) in the ghost-layer tests
+
+
+@pytest.fixture(scope="module")
+def ghost_scene():
+    """Ground hit densely by rays from 1.7 m above it, and the points of a band from 0.1 m above it
+    to 0.5 m below, where training samples fall: ((N,3) hits, (3,) origin, (M,3) band points)."""
     r, a = np.meshgrid(np.arange(3.0, 10.0, 0.1), np.deg2rad(np.arange(-20.0, 20.0, 0.5)), indexing="ij")
-    hits = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, z0)], -1).reshape(-1, 3).astype(np.float32)
-    origin = np.array([0.0, 0.0, z0 + 1.7])
+    hits = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(r, GHOST_Z0)], -1).reshape(-1, 3).astype(np.float32)
+    origin = np.array([0.0, 0.0, GHOST_Z0 + 1.7])
     behind = torch.cat([torch.from_numpy(hits) + torch.tensor([0.0, 0.0, dz]) for dz in np.arange(RES, -0.5, -0.05)])
+    return hits, origin, behind
+
+
+def ghost_field(c):
+    """A field zero at the ground and again 0.3 m under it, positive between (a ghost layer, as the
+    trained field gives under the street's sidewalks, deeper than the surface samples' band)."""
+    return ExactField(c, fn=lambda p: np.abs(p[:, 2] - GHOST_Z0 + 0.15) - 0.15)
+
+
+def test_the_hit_rule_removes_a_ghost_layer_behind_densely_hit_ground(ghost_scene):
+    """With the default settings (free-side rule off) the ghost layer's vertices lie 0.3 m from
+    the nearest hit, beyond the dense hits' reach, and only the ground is meshed."""
+    hits, _, behind = ghost_scene
+    c = mesher_config()
+    assert c.mesher.free_side_depth == 0.0 and c.mesher.hit_distance_dense < 0.3 - RES
+    field = ghost_field(c)
+    field.octree.allocate(behind)
+    field.octree.add_support(behind)
+    field.octree.mark_hits(torch.from_numpy(hits))
+    mesh = Mesher(c.mesher).full_mesh(field)
+    assert np.abs(mesh.vertices[:, 2] - GHOST_Z0).max() < 1e-3
+    assert len(mesh.vertices) > 1000
+
+
+def test_a_field_turning_positive_again_behind_the_ground_is_not_meshed_there(ghost_scene):
+    """The free-side rule (off by default) removes the ghost layer by itself, hit rule aside
+    (here every band point counts as a hit): its cells have their free side in leaves no ray
+    crossed, and only the ground is meshed."""
+    z0 = GHOST_Z0
+    hits, origin, behind = ghost_scene
+    r = np.hypot(hits[:, 0], hits[:, 1])
+    a = np.arctan2(hits[:, 1], hits[:, 0])
 
     def mesh_with(depth):
         c = mesher_config(**{"mesher.free_side_depth": depth})
-        field = ExactField(c, fn=lambda p: np.abs(p[:, 2] - z0 + 0.15) - 0.15)  # zero at z0, z0 - 0.3
+        field = ghost_field(c)
         fill(field, behind, seen_by(field, c, hits, origin, 1.0))
         return Mesher(c.mesher).full_mesh(field)
 
@@ -381,7 +416,7 @@ def test_a_field_turning_positive_again_behind_the_ground_is_not_meshed_there():
     assert (np.abs(ghost - z0) < 1e-3).sum() > 1000 and (np.abs(ghost - z0 + 0.3) < 1e-3).sum() > 1000
     mesh = mesh_with(1.0)
     assert np.abs(mesh.vertices[:, 2] - z0).max() < 1e-3  # the ghost layer is gone
-    inner = hits[(r.ravel() > 3.5) & (r.ravel() < 9.5) & (np.abs(a.ravel()) < np.deg2rad(19.0))]
+    inner = hits[(r > 3.5) & (r < 9.5) & (np.abs(a) < np.deg2rad(19.0))]
     d, _ = scipy.spatial.cKDTree(mesh.sample(200_000, return_index=False)[:, :2]).query(inner[:, :2])
     assert np.mean(d < 0.1) > 0.99  # and the ground is whole
 

@@ -307,16 +307,30 @@ def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays(one_sca
     assert covered > 0.995, covered
 
 
-def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free(one_scan):
-    # the mesher keeps a zero crossing only where its free side lies in such leaves
-    mapper, hits, ray, r = one_scan
-    depth = mapper.cfg.mesher.free_side_depth
+def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free():
+    # with the free-side rule on, the mesher keeps a zero crossing only where its free side lies
+    # in such leaves
+    depth = 1.0
+    mapper = engine(**{"sampling.rays_per_scan": 200, "mesher.free_side_depth": depth})
+    origin = TRAJECTORY[2]
+    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
+    mapper.ingest(noisy, origin)
+    hits = torch.from_numpy(noisy.astype(np.float32))
+    ray = hits - torch.from_numpy(origin.astype(np.float32))
+    r = ray.norm(dim=1, keepdim=True)
     valid = (r[:, 0] > mapper.cfg.sampling.min_range) & (r[:, 0] > depth)
     t = torch.rand(int(valid.sum()), 1) * depth
     before = hits[valid] - t * ray[valid] / r[valid]
     octree = mapper.trainer.field.octree
     assert octree.seen_free(before).float().mean() > 0.995  # slivers, as for the band
     assert not octree.seen_free(hits[valid] + 2.0 * ray[valid] / r[valid]).all()
+
+
+def test_without_the_free_side_rule_no_leaf_is_marked_seen_free(one_scan):
+    # the marks cost a walk of every ray's last metre at each scan; only the rule reads them
+    mapper, *_ = one_scan
+    assert mapper.cfg.mesher.free_side_depth == 0.0
+    assert len(mapper.trainer.field.octree.seen) == 0
 
 
 def test_a_thinned_scan_walks_fewer_hits_but_draws_as_many_rays():
@@ -496,6 +510,19 @@ def test_a_mesh_save_with_no_surface_yet_is_refused_and_keeps_the_earlier_file(t
     mapper.save_checkpoint(tmp_path / "map.pt")
     assert mesh_tool.main([str(tmp_path / "map.pt"), "--out", str(path)]) == 1
     assert path.read_bytes() == b"an earlier run's mesh"
+
+
+def test_a_saved_map_is_not_meshed_with_a_free_side_rule_deeper_than_its_marks(tmp_path, capsys):
+    # the seen-free marks are made while mapping, as deep as mesher.free_side_depth then said:
+    # meshing with a deeper rule would drop surface that was seen, so the mesh tool refuses it
+    from hessianforge_ros.tools import mesh as mesh_tool
+    engine(**{"mesher.free_side_depth": 0.5}).save_checkpoint(tmp_path / "map.pt")
+    assert mesh_tool.main([str(tmp_path / "map.pt"), "--out", str(tmp_path / "m.ply"),
+                           "--set", "mesher.free_side_depth=1"]) == 2
+    assert "mesher.free_side_depth: 1 m is more than the 0.5 m this map was made with" in capsys.readouterr().err
+    restored = Mapper.from_checkpoint(tmp_path / "map.pt", use_odometry=False)
+    restored.set_output({"mesher.free_side_depth": 0.25})  # less, or 0: the marks cover it
+    assert restored.cfg.mesher.free_side_depth == 0.25 and not (tmp_path / "m.ply").exists()
 
 
 def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp_path):
