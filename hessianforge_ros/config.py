@@ -79,7 +79,8 @@ class SamplingConfig:
                                  "ray, so they reach sigma off the surface, at most this many sigma",
                                  min=1.0)
     min_range: float = _f(1.5, "hits closer than this are ignored (m)", min=0.0)
-    # 80 m, not 60: on open scenes the last 20 m hold much of what the scans observed (docs/scenes.md)
+    # 80 m, not 60: on the simulated hills the nearest hit of 9.6 % of the observed surface was
+    # measured from farther than 60 m (docs/scenes.md)
     max_range: float = _f(80.0, "hits farther than this are ignored (m)", min=0.0, min_exclusive=True)
 
 

@@ -9,7 +9,8 @@ replay buffer under the training lock, in milliseconds:
   beyond; along a grazing ray the band hardly leaves the surface);
 * hit cells: the quarter-leaf cells of each leaf that hold a hit (``hit_cells.hit_bits``), for the
   mesher's rule that keeps surface only near measured points;
-* seen-free marks: the leaves the last ``mesher.free_side_depth`` metres of every ray cross;
+* seen-free marks: the leaves the last ``mesher.free_side_depth`` metres of every ray cross (none
+  at the default 0: the mesher's free-side rule is off);
 * normals: the incidence cosine of each ray drawn for training (``normals.ScanNormals``);
 * samples: surface and free-space samples along the drawn rays (``sampling``), counted in their
   leaves' support, into the replay buffer where they fall inside the map.
