@@ -279,17 +279,21 @@ def test_a_damaged_or_foreign_map_file_is_refused_naming_it(tmp_path):
     assert "octree.leaf_size" in damaged(lambda state: state["config"].update({"octree.leaf_size": -1.0}))
 
 
-@pytest.fixture(scope="module")
-def one_scan():
+def scanned_once(**overrides):
     """A mapper after one noiseless scan of which 200 rays were drawn: (mapper, hits (N,3),
     rays from the sensor to them (N,3), their lengths (N,1))."""
-    mapper = engine(**{"sampling.rays_per_scan": 200})
+    mapper = engine(**{"sampling.rays_per_scan": 200, **overrides})
     origin = TRAJECTORY[2]
     noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
     mapper.ingest(noisy, origin)
     hits = torch.from_numpy(noisy.astype(np.float32))
     ray = hits - torch.from_numpy(origin.astype(np.float32))
     return mapper, hits, ray, ray.norm(dim=1, keepdim=True)
+
+
+@pytest.fixture(scope="module")
+def one_scan():
+    return scanned_once()
 
 
 def test_every_measured_hit_gets_feature_nodes_not_only_the_sampled_rays(one_scan):
@@ -311,13 +315,7 @@ def test_the_last_stretch_of_every_ray_before_its_hit_is_seen_free():
     # with the free-side rule on, the mesher keeps a zero crossing only where its free side lies
     # in such leaves
     depth = 1.0
-    mapper = engine(**{"sampling.rays_per_scan": 200, "mesher.free_side_depth": depth})
-    origin = TRAJECTORY[2]
-    noisy, _ = scenes.scan(origin, noise=0.0, rng=np.random.default_rng(2), max_range=10.0)
-    mapper.ingest(noisy, origin)
-    hits = torch.from_numpy(noisy.astype(np.float32))
-    ray = hits - torch.from_numpy(origin.astype(np.float32))
-    r = ray.norm(dim=1, keepdim=True)
+    mapper, hits, ray, r = scanned_once(**{"mesher.free_side_depth": depth})
     valid = (r[:, 0] > mapper.cfg.sampling.min_range) & (r[:, 0] > depth)
     t = torch.rand(int(valid.sum()), 1) * depth
     before = hits[valid] - t * ray[valid] / r[valid]
