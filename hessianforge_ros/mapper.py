@@ -64,6 +64,16 @@ def _arrays(state):
     return state
 
 
+def _check_free_side(recorded: MapperConfig, asked: MapperConfig) -> None:
+    """Raise ConfigError when ``asked`` meshes a map made under ``recorded`` with a deeper
+    free-side rule than its leaves were marked for: that rule would drop surface that was seen."""
+    made, wanted = recorded.mesher.free_side_depth, asked.mesher.free_side_depth
+    if wanted > made:
+        raise ConfigError(f"mesher.free_side_depth: {wanted:g} m is more than the {made:g} m "
+                          f"this map was made with; its leaves are marked seen free only that "
+                          f"far before each hit (it may be lowered, or 0 to turn the rule off)")
+
+
 class EmptyMesh(ValueError):
     """A mesh save found no surface in the field (too early: no zero crossing yet); nothing was
     written, so an earlier file at the path is kept."""
@@ -227,11 +237,7 @@ class Mapper:
                               f"saved map's mesh")
         if overrides:
             cfg = config_from_flat({**to_flat(self.cfg), **overrides})
-            recorded, asked = self.cfg.mesher.free_side_depth, cfg.mesher.free_side_depth
-            if asked > recorded:
-                raise ConfigError(f"mesher.free_side_depth: {asked:g} m is more than the {recorded:g} m "
-                                  f"this map was made with; its leaves are marked seen free only that "
-                                  f"far before each hit (it may be lowered, or 0 to turn the rule off)")
+            _check_free_side(self.cfg, cfg)
             self.cfg = cfg
             with self._mesh_lock:
                 self.mesher, self._display = Mesher(self.cfg.mesher), None
@@ -329,7 +335,8 @@ class Mapper:
                         use_odometry: bool = True, front=None) -> "Mapper":
         """Continue from a checkpoint. Octree and decoder sizes come from the checkpoint; odometry
         restarts at the last saved pose (the robot is assumed to resume where mapping stopped).
-        ``front`` as for ``Mapper``. A file that is not such a map raises ValueError naming it."""
+        ``front`` as for ``Mapper``. A file that is not such a map raises ValueError naming it;
+        ``cfg`` with a free-side rule deeper than the map was made with, ConfigError."""
         try:
             # tensors and plain data only: a map file from elsewhere cannot run code here
             # (numpy arrays, as maps saved before their hit map was stored as tensors hold, are
@@ -348,17 +355,25 @@ class Mapper:
             raise ValueError(f"{path}: not a readable hessianforge_ros checkpoint ({exc})") from exc
         try:
             return cls._restore(state, cfg, use_odometry, front)
+        except ConfigError:  # the caller's settings, not the file
+            raise
         except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
             raise ValueError(f"{path}: not a map this package can continue "
                              f"({type(exc).__name__}: {exc})") from exc
 
     @classmethod
     def _restore(cls, state: dict, cfg: MapperConfig | None, use_odometry: bool, front) -> "Mapper":
-        saved = config_from_flat(state["config"])
+        try:
+            saved = config_from_flat(state["config"])
+        except ConfigError as exc:
+            raise ValueError(f"its settings: {exc}") from None
         poses = [(float(s), np.array(p, dtype=np.float64)) for s, p in state["poses"]]
         if any(p.shape != (4, 4) or not np.isfinite(p).all() for _, p in poses):
             raise ValueError("a saved pose is not a finite 4 x 4 matrix")
-        cfg = cfg or saved
+        if cfg is None:
+            cfg = saved
+        else:  # new scans are marked as deep as cfg says, the saved ones only as deep as before
+            _check_free_side(saved, cfg)
         cfg.octree, cfg.decoder = saved.octree, saved.decoder
         field = NeuralSDF.from_state(state["field"], pick_device(cfg.trainer.device))
         mapper = cls(cfg, use_odometry, field, front)

@@ -5,7 +5,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from hessianforge_ros.simulation import analytic as scenes
-from hessianforge_ros.config import config_from_flat
+from hessianforge_ros.config import ConfigError, config_from_flat
 from hessianforge_ros import trainer as trainer_module
 from hessianforge_ros.mapper import Mapper
 from hessianforge_ros.raycast import first_per_cube
@@ -521,6 +521,12 @@ def test_a_saved_map_is_not_meshed_with_a_free_side_rule_deeper_than_its_marks(t
     restored = Mapper.from_checkpoint(tmp_path / "map.pt", use_odometry=False)
     restored.set_output({"mesher.free_side_depth": 0.25})  # less, or 0: the marks cover it
     assert restored.cfg.mesher.free_side_depth == 0.25 and not (tmp_path / "m.ply").exists()
+    # continuing the map (the node's node.map_file) under such a rule is refused the same way
+    deeper = small_config(**{"mesher.free_side_depth": 1.0})
+    with pytest.raises(ConfigError, match="mesher.free_side_depth: 1 m is more than the 0.5 m"):
+        Mapper.from_checkpoint(tmp_path / "map.pt", deeper, False)
+    shallower = Mapper.from_checkpoint(tmp_path / "map.pt", small_config(), False)
+    assert shallower.cfg.mesher.free_side_depth == 0.0
 
 
 def test_map_reads_a_bag_and_poses_it_by_odometry_in_the_ground_truths_frame(tmp_path):
