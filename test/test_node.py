@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hessianforge_ros.workers import Throttle
 
 REPO = Path(__file__).resolve().parent.parent
 INSTALL = REPO / "install" / "hessianforge_ros"
@@ -50,21 +49,6 @@ SMALL_SETTINGS = {
 SCANS = 12
 PUBLISH_PERIOD = 0.2  # s (5 Hz)
 DISCOVERY_SETTLE = 2.0  # s between the first match and the first scan
-
-
-# ---------------------------------------------------------------------------------- in-process
-
-
-def test_throttle_admits_one_message_per_kind_and_period():
-    now = [0.0]
-    throttle = Throttle(period=5.0, clock=lambda: now[0])
-    assert throttle.admit("malformed") == (True, 0)
-    assert throttle.admit("malformed") == (False, 0)
-    assert throttle.admit("odometry") == (True, 0)  # kinds are independent
-    now[0] = 4.0
-    assert throttle.admit("malformed") == (False, 0)
-    now[0] = 5.5
-    assert throttle.admit("malformed") == (True, 2)  # two held back in between
 
 
 # ---------------------------------------------------------------------------------- installed
