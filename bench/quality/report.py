@@ -80,16 +80,12 @@ def comparisons(rows: dict[str, dict]) -> list[dict]:
     if "tsdf" in rows:
         add("full method vs TSDF: F-score", rows["tsdf"]["f_score"], full["f_score"],
             full["f_score"] >= rows["tsdf"]["f_score"], ("met", "NOT met"))
-    best = max(baselines, key=lambda n: rows[n]["f_score"])
-    add(f"full method vs the best baseline ({ROWS[best]}): F-score, aim +{AIM_F_MARGIN:g} points",
-        rows[best]["f_score"], full["f_score"], full["f_score"] >= rows[best]["f_score"] + AIM_F_MARGIN,
-        ("aim met", "aim NOT met"))
-    judged = [n for n in baselines if finite(rows[n].get("whole_f"))]
-    if judged and finite(full.get("whole_f")):
-        best = max(judged, key=lambda n: rows[n]["whole_f"])
-        add(f"full method vs the best baseline ({ROWS[best]}): F whole, aim +{AIM_F_MARGIN:g} points",
-            rows[best]["whole_f"], full["whole_f"], full["whole_f"] >= rows[best]["whole_f"] + AIM_F_MARGIN,
-            ("aim met", "aim NOT met"))
+    for key, name in (("f_score", "F-score"), ("whole_f", "F whole")):
+        judged = [n for n in baselines if finite(rows[n].get(key))]
+        if judged and finite(full.get(key)):
+            best = max(judged, key=lambda n: rows[n][key])
+            add(f"full method vs the best baseline ({ROWS[best]}): {name}, aim +{AIM_F_MARGIN:g} points",
+                rows[best][key], full[key], full[key] >= rows[best][key] + AIM_F_MARGIN, ("aim met", "aim NOT met"))
     curved = [n for n in baselines if finite(rows[n].get("smoothness"))]
     if curved and finite(full.get("smoothness")):
         smoothest = min(curved, key=lambda n: rows[n]["smoothness"])
