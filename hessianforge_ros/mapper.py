@@ -65,8 +65,9 @@ def _arrays(state):
 
 
 def _check_free_side(recorded: MapperConfig, asked: MapperConfig) -> None:
-    """Raise ConfigError when ``asked`` meshes a map made under ``recorded`` with a deeper
-    free-side rule than its leaves were marked for: that rule would drop surface that was seen."""
+    """Raise ConfigError when ``asked`` meshes or continues a map made under ``recorded`` with a
+    deeper free-side rule than its leaves were marked for: that rule would drop surface that was
+    seen."""
     made, wanted = recorded.mesher.free_side_depth, asked.mesher.free_side_depth
     if wanted > made:
         raise ConfigError(f"mesher.free_side_depth: {wanted:g} m is more than the {made:g} m "
