@@ -510,9 +510,9 @@ def test_a_mesh_save_with_no_surface_yet_is_refused_and_keeps_the_earlier_file(t
     assert path.read_bytes() == b"an earlier run's mesh"
 
 
-def test_a_saved_map_is_not_meshed_with_a_free_side_rule_deeper_than_its_marks(tmp_path, capsys):
+def test_a_saved_map_is_not_meshed_or_continued_with_a_free_side_rule_deeper_than_its_marks(tmp_path, capsys):
     # the seen-free marks are made while mapping, as deep as mesher.free_side_depth then said:
-    # meshing with a deeper rule would drop surface that was seen, so the mesh tool refuses it
+    # meshing or continuing with a deeper rule would drop surface that was seen, so both refuse it
     from hessianforge_ros.tools import mesh as mesh_tool
     engine(**{"mesher.free_side_depth": 0.5}).save_checkpoint(tmp_path / "map.pt")
     assert mesh_tool.main([str(tmp_path / "map.pt"), "--out", str(tmp_path / "m.ply"),
