@@ -1,10 +1,12 @@
 """Memory on a long drive: does it grow with the surface mapped, or with the time driven?
 
-    python bench/bench_memory.py [--km 4] [--laps 1] [--out DIR] [--skip-map] [--skip-node] [--params FILE]
+    python bench/bench_memory.py [--km 4] [--laps 1] [--lidar-range 60] [--out DIR] [--skip-map] [--skip-node]
+                                 [--params FILE]
 
 Run it in the built environment. A simulated street is driven out and back (``--km`` in all, half
 each way: the way back sees no new surface, so whatever grows on it grows with time), by a 32-beam
-LiDAR at 10 Hz, 2 cm range noise, speed easing in and out at the ends (up to ~13 m/s).
+LiDAR at 10 Hz (hits to ``--lidar-range``, 60 m), 2 cm range noise, speed easing in and out at the
+ends (up to ~13 m/s).
 
 1. ``map``'s engine (``pipeline.map_sequence``, KISS-ICP poses, the front-end process) with cheap
    training: every 100 scans the resident memory of the process and its front end, and the bytes
@@ -31,7 +33,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -251,7 +253,8 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
 
 def report(result: dict) -> str:
     km, half = result["km"], result["km"] / 2.0
-    lines = [f"# Memory on a {km:g} km drive, out and back ({LIDAR.beams}-beam LiDAR at 10 Hz)", ""]
+    lines = [f"# Memory on a {km:g} km drive, out and back ({LIDAR.beams}-beam LiDAR at 10 Hz, "
+             f"hits to {LIDAR.max_range:g} m)", ""]
     if "map" in result:
         m = result["map"]
         parts = ["rss_mb", "front_end_rss_mb", "octree", "adam", "replay", "hit_map", "mesh_cache", "poses",
@@ -322,21 +325,25 @@ def plot(result: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
+    global LIDAR
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--km", type=float, default=4.0, help="length of the drive, out and back (km)")
     parser.add_argument("--laps", type=int, default=1, help="drives of the node over the same street (a soak)")
     parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--lidar-range", type=float, default=LIDAR.max_range,
+                        help="the simulated LiDAR's reach (m); hits farther than sampling.max_range are dropped")
     parser.add_argument("--out", type=Path, default=Path("out/bench_memory"))
     parser.add_argument("--params", type=Path, default=None, help="settings (default: cheap training)")
     parser.add_argument("--skip-map", action="store_true")
     parser.add_argument("--skip-node", action="store_true")
     args = parser.parse_args(argv)
+    LIDAR = replace(LIDAR, max_range=args.lidar_range)
     args.out.mkdir(parents=True, exist_ok=True)
     settings = args.params
     if settings is None:
         settings = args.out / "settings.yaml"
         settings.write_text(yaml.safe_dump({"/**": {"ros__parameters": CHEAP}}))
-    result = {"km": args.km, "lidar": {"beams": LIDAR.beams, "columns": LIDAR.columns}}
+    result = {"km": args.km, "lidar": {"beams": LIDAR.beams, "columns": LIDAR.columns, "max_range": LIDAR.max_range}}
     if not args.skip_map:
         result["map"] = run_map(load_config(settings), args.km, args.seed, args.out)
     if not args.skip_node:
