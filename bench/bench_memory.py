@@ -75,8 +75,9 @@ class OutAndBack(Trajectory):
         return self.distance(t) if t <= half else 2.0 * self.one_way - self.distance(t)
 
 
-def drive(km: float, seed: int):
-    """(trajectory, scan count, a function k -> Scan of sweep k) for a drive of ``km`` km."""
+def drive(km: float, seed: int, reach: float):
+    """(trajectory, scan count, a function k -> Scan of sweep k) for a drive of ``km`` km by
+    ``LIDAR`` with hits to ``reach`` (m)."""
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
     one_way = 500.0 * km
@@ -84,12 +85,13 @@ def drive(km: float, seed: int):
     street = StreetConfig(length=one_way + 60.0, seed=seed, pole_spacing=(4.0, 8.0),
                           tree_spacing=(4.0, 8.0), car_gap=(0.5, 3.0), building_length=(4.0, 8.0))
     intersector = RayMeshIntersector(make_scene("street", street))
+    lidar = replace(LIDAR, max_range=reach)
     count = int(trajectory.duration * LIDAR.rate)
 
     def sweep(k: int) -> Scan:
         rng = np.random.default_rng([seed, k])
         start, end = trajectory.pose(k / LIDAR.rate), trajectory.pose((k + 1) / LIDAR.rate)
-        s = scan(intersector, start, LIDAR, rng, pose_end=end)
+        s = scan(intersector, start, lidar, rng, pose_end=end)
         return Scan(s.points, s.times, k / LIDAR.rate, start)
 
     return trajectory, count, sweep
@@ -120,10 +122,10 @@ def growth(rows: list[dict], key: str, half_km: float) -> tuple[float, float]:
     return slope(out), slope(back)
 
 
-def run_map(cfg, km: float, seed: int, out: Path) -> dict:
+def run_map(cfg, km: float, seed: int, reach: float, out: Path) -> dict:
     from hessianforge_ros.pipeline import map_sequence
 
-    trajectory, count, sweep = drive(km, seed)
+    trajectory, count, sweep = drive(km, seed, reach)
     rows = []
 
     def sample(mapper, s: Scan):
@@ -153,13 +155,13 @@ def run_map(cfg, km: float, seed: int, out: Path) -> dict:
             "save_s": time.perf_counter() - t0 + result.timing.get("meshing_s", 0.0)}
 
 
-def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> dict:
+def run_node(settings: Path, km: float, seed: int, reach: float, out: Path, laps: int = 1) -> dict:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
     from msg_adapters.point_cloud2 import to_point_cloud2
 
-    trajectory, count, sweep = drive(km, seed)
+    trajectory, count, sweep = drive(km, seed, reach)
     print(f"node: simulating {count} scans ...", flush=True)
     clouds = [to_point_cloud2(s.points, 100.0 + s.stamp, "lidar", times=s.times)
               for s in (sweep(k) for k in range(count))]
@@ -254,7 +256,7 @@ def run_node(settings: Path, km: float, seed: int, out: Path, laps: int = 1) -> 
 def report(result: dict) -> str:
     km, half = result["km"], result["km"] / 2.0
     lines = [f"# Memory on a {km:g} km drive, out and back ({LIDAR.beams}-beam LiDAR at 10 Hz, "
-             f"hits to {LIDAR.max_range:g} m)", ""]
+             f"hits to {result['lidar']['max_range']:g} m)", ""]
     if "map" in result:
         m = result["map"]
         parts = ["rss_mb", "front_end_rss_mb", "octree", "adam", "replay", "hit_map", "mesh_cache", "poses",
@@ -325,7 +327,6 @@ def plot(result: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    global LIDAR
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--km", type=float, default=4.0, help="length of the drive, out and back (km)")
     parser.add_argument("--laps", type=int, default=1, help="drives of the node over the same street (a soak)")
@@ -337,17 +338,16 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-map", action="store_true")
     parser.add_argument("--skip-node", action="store_true")
     args = parser.parse_args(argv)
-    LIDAR = replace(LIDAR, max_range=args.lidar_range)
     args.out.mkdir(parents=True, exist_ok=True)
     settings = args.params
     if settings is None:
         settings = args.out / "settings.yaml"
         settings.write_text(yaml.safe_dump({"/**": {"ros__parameters": CHEAP}}))
-    result = {"km": args.km, "lidar": {"beams": LIDAR.beams, "columns": LIDAR.columns, "max_range": LIDAR.max_range}}
+    result = {"km": args.km, "lidar": {"beams": LIDAR.beams, "columns": LIDAR.columns, "max_range": args.lidar_range}}
     if not args.skip_map:
-        result["map"] = run_map(load_config(settings), args.km, args.seed, args.out)
+        result["map"] = run_map(load_config(settings), args.km, args.seed, args.lidar_range, args.out)
     if not args.skip_node:
-        result["node"] = run_node(settings, args.km, args.seed, args.out, args.laps)
+        result["node"] = run_node(settings, args.km, args.seed, args.lidar_range, args.out, args.laps)
     text = report(result)
     print(text)
     atomic.write_text(args.out / "memory.md", text)
