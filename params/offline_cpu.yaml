@@ -40,6 +40,3 @@
       # leaves, so at 0.1 m every cell straddling a leaf face at the map's border is lost (30 scans,
       # same field: 0.05 m gave recall 90.4 vs 84.9 %, C-L1 0.0296 vs 0.0336)
       resolution: 0.05
-      # the free-side rule, off by default since the hit rule: the README's table was measured with
-      # it on, so this file keeps it until that table is made again (docs/scenes.md)
-      free_side_depth: 1.0
