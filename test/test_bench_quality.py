@@ -1,5 +1,5 @@
-"""The quality benchmark's own parts: the ray-based TSDF baseline, the target verdicts and the
-kinds of surface each scene is scored by."""
+"""The quality benchmark's own parts: the ray-based TSDF baseline, the target verdicts, the
+kinds of surface each scene is scored by and which earlier rows may be reused."""
 import dataclasses
 import json
 import sys
@@ -12,7 +12,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from quality.baselines import RayTSDF  # noqa: E402
 from quality.report import comparisons  # noqa: E402
-from quality.rows import ORDER  # noqa: E402
+from quality.rows import ORDER, previous_rows  # noqa: E402
 from quality.scoring import observed_row, off_surface, region_samples, surface_points, whole_f  # noqa: E402
 
 from hessianforge_ros import metrics  # noqa: E402
@@ -213,3 +213,27 @@ def test_label_check_reads_the_true_cosine_off_the_exact_mesh_and_the_overstatem
         assert row["no_normal_pct"] == pytest.approx(50.0, abs=3.0)
         assert row["over_p50"] >= 2.0 and row["over_p90"] > 5.0
         assert row["over_2x_pct"] == pytest.approx(50.0, abs=3.0)
+
+
+def test_a_poisson_row_is_reused_only_when_made_with_the_same_poisson_inputs(tmp_path):
+    """Poisson reads its own inputs, not the mapper's grid: a previous row made with other inputs
+    (or by a run that did not record them) is refused, one made with the same is reused whatever
+    the mapper's settings were."""
+    from quality.baselines import POISSON
+    (tmp_path / "rows" / "poisson").mkdir(parents=True)
+    (tmp_path / "rows" / "poisson" / "mesh.ply").write_text("")
+    inputs = dataclasses.asdict(POISSON)
+
+    def previous(settings):
+        rows = [{"name": "poisson", "faces": 10}]
+        (tmp_path / "quality.json").write_text(json.dumps({"rows": rows, "settings": settings}))
+
+    now = {"config": {"mesher": {"resolution": 0.05}}, "poisson": inputs}
+    previous({"config": {"mesher": {"resolution": 0.1}}, "poisson": inputs})
+    assert previous_rows(tmp_path, ["poisson"], False, now)["poisson"]["faces"] == 10
+    previous({"config": {"mesher": {"resolution": 0.05}}, "poisson": {**inputs, "voxel": 0.025}})
+    with pytest.raises(SystemExit, match="poisson.voxel"):
+        previous_rows(tmp_path, ["poisson"], False, now)
+    previous({"config": {"mesher": {"resolution": 0.05}}})
+    with pytest.raises(SystemExit, match="row poisson"):
+        previous_rows(tmp_path, ["poisson"], False, now)

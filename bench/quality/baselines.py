@@ -3,6 +3,8 @@ integrating LiDAR rays) and screened Poisson reconstruction (Open3D).
 """
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,21 @@ from hessianforge_ros.voxels import CellKeys
 
 TSDF_NOTE = ("ray-based projective TSDF written with numpy on the LiDAR rays, as VDBFusion integrates "
              "them (Open3D's TSDF integrator takes pinhole depth images only)")
+
+
+@dataclass(frozen=True)
+class PoissonInputs:
+    """Screened Poisson's own settings, the same whatever the mapper's. They once followed
+    ``mesher.resolution``; at the offline settings' 0.05 m grid (hits down-sampled to 0.025 m,
+    normals within 0.15 m) the sparse far rings got poor normals: on the hills' scans F whole 78.2
+    against 89.4 % here, 1,493 against 321 m² off the ground truth (docs/scenes.md)."""
+    voxel: float = 0.05  # the hits are down-sampled to one per cube of this edge (m)
+    normal_radius: float = 0.3  # normals by PCA of the neighbours within this radius (m), at most 30
+    depth: int = 11  # Poisson octree depth
+    density_quantile: float = 0.05  # vertices of the lowest density quantile are removed
+
+
+POISSON = PoissonInputs()
 
 
 KEYS = CellKeys.world()  # the TSDF's voxel keys (at 5 cm voxels: +-26 km)
@@ -161,14 +178,16 @@ def run_tsdf(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dict]:
 
 
 def run_poisson(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dict]:
+    """Screened Poisson over every hit of the scans, normals turned towards the sensor, with the
+    inputs of ``POISSON`` (``cfg`` is taken as ``run_tsdf`` takes it, and not read)."""
     import open3d as o3d  # only reached when the import works
     pts, normals = [], []
     for points, origin in world_scans(sim_dir):
         pts.append(points)
         normals.append(origin[None, :] - points)  # orient normals towards the sensor
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack(pts)))
-    cloud = cloud.voxel_down_sample(cfg.mesher.resolution / 2)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * cfg.mesher.resolution, max_nn=30))
+    cloud = cloud.voxel_down_sample(POISSON.voxel)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=POISSON.normal_radius, max_nn=30))
     sensor_dirs = np.vstack(normals)
     tree = cKDTree(np.vstack(pts))
     _, idx = tree.query(np.asarray(cloud.points), k=1)
@@ -176,8 +195,8 @@ def run_poisson(sim_dir: Path, cfg, row_dir: Path) -> tuple[trimesh.Trimesh, dic
     flip = np.einsum("ij,ij->i", n, sensor_dirs[idx]) < 0
     n[flip] *= -1
     cloud.normals = o3d.utility.Vector3dVector(n)
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=11)
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=POISSON.depth)
     density = np.asarray(density)
-    mesh.remove_vertices_by_mask(density < np.quantile(density, 0.05))
+    mesh.remove_vertices_by_mask(density < np.quantile(density, POISSON.density_quantile))
     out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=False)
-    return out, {"depth": 11, "density_quantile_removed": 0.05}
+    return out, dataclasses.asdict(POISSON)

@@ -17,7 +17,7 @@ import trimesh
 
 from hessianforge_ros import atomic, metrics
 from hessianforge_ros.runtime import available_cores
-from .baselines import run_poisson, run_tsdf
+from .baselines import POISSON, run_poisson, run_tsdf
 
 
 ROWS = {
@@ -49,12 +49,14 @@ ABLATION = ["plain", "vcycle", "hessian", "refine"]
 AIM_F_MARGIN = 2.0  # F-score points above the best baseline that the full method aims at
 
 
-# The settings each baseline reads (run_tsdf, run_poisson); a learned row depends on all of them.
-# --reuse of a baseline compares only these, so a new engine setting does not re-make it.
+# The settings each baseline reads (run_tsdf, run_poisson; keys of run_settings); a learned row
+# depends on all of them. --reuse of a baseline compares only these, so a new engine setting does
+# not re-make it.
 BASELINE_SETTINGS = {
-    "tsdf": ["mesher.resolution", "mesher.block_cells", "mesher.min_component_faces",
-             "sampling.min_range", "sampling.max_range"],
-    "poisson": ["mesher.resolution"],
+    "tsdf": [f"config.{k}" for k in ["mesher.resolution", "mesher.block_cells",
+                                     "mesher.min_component_faces", "sampling.min_range",
+                                     "sampling.max_range"]],
+    "poisson": [f"poisson.{f.name}" for f in dataclasses.fields(POISSON)],
 }
 
 
@@ -277,7 +279,7 @@ def previous_rows(out: Path, names: list[str], simulated: bool, settings: dict) 
         raise SystemExit(f"--reuse: cannot read the previous rows from {path}: {exc}")
     before, now = _dotted(previous["settings"]), _dotted(settings)
     for name in names:
-        keys = now if name not in BASELINE_SETTINGS else [f"config.{k}" for k in BASELINE_SETTINGS[name]]
+        keys = BASELINE_SETTINGS.get(name, now)
         differ = {k: (before.get(k), now.get(k)) for k in keys if before.get(k) != now.get(k)}
         if differ:
             raise SystemExit(f"--reuse: row {name} of the previous run used other settings (previous, "
@@ -308,7 +310,7 @@ def run_settings(args, cfg) -> dict:
     return {"steps_per_scan": args.steps, "params": str(args.params), "cpu_small": args.cpu_small,
             "sets": list(args.set),
             "mesher_resolution_m": cfg.mesher.resolution,
-            "config": resolved(cfg)}
+            "config": resolved(cfg), "poisson": dataclasses.asdict(POISSON)}
 
 
 def resolved(cfg) -> dict:
