@@ -22,7 +22,8 @@ and two classical baselines:
                hash, marching cubes from scikit-image), i.e. VDBFusion's integration of LiDAR
                rays; Open3D's TSDF integrator takes pinhole depth images only, which would mean
                re-projecting each 360 degree scan into virtual cameras (and resampling its rays)
-6. ``poisson`` screened Poisson reconstruction, only when ``import open3d`` works
+6. ``poisson`` screened Poisson reconstruction, only when ``import open3d`` works, with inputs of
+               its own whatever the mapper's settings (``quality.baselines.POISSON``)
 
 Every mesh is scored against OUT/sim/gt_mesh.ply with ``metrics.evaluate_mesh`` (F-score threshold
 0.1 m) inside the region that all predictions cover (``metrics.common_region``), so that parts of

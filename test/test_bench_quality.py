@@ -218,7 +218,7 @@ def test_label_check_reads_the_true_cosine_off_the_exact_mesh_and_the_overstatem
 def test_a_poisson_row_is_reused_only_when_made_with_the_same_poisson_inputs(tmp_path):
     """Poisson reads its own inputs, not the mapper's grid: a previous row made with other inputs
     (or by a run that did not record them) is refused, one made with the same is reused whatever
-    the mapper's settings were."""
+    the mapper's settings were; a learned row is reused whatever Poisson's inputs were."""
     from quality.baselines import POISSON
     (tmp_path / "rows" / "poisson").mkdir(parents=True)
     (tmp_path / "rows" / "poisson" / "mesh.ply").write_text("")
@@ -237,3 +237,9 @@ def test_a_poisson_row_is_reused_only_when_made_with_the_same_poisson_inputs(tmp
     previous({"config": {"mesher": {"resolution": 0.05}}})
     with pytest.raises(SystemExit, match="row poisson"):
         previous_rows(tmp_path, ["poisson"], False, now)
+    (tmp_path / "rows" / "hessian").mkdir()
+    (tmp_path / "rows" / "hessian" / "mesh.ply").write_text("")
+    rows = [{"name": "hessian", "faces": 5}]
+    (tmp_path / "quality.json").write_text(json.dumps({"rows": rows, "settings": now | {"poisson": {}}}))
+    assert previous_rows(tmp_path, ["hessian"], False, now)["hessian"]["faces"] == 5, \
+        "a learned row does not depend on Poisson's inputs"

@@ -279,7 +279,7 @@ def previous_rows(out: Path, names: list[str], simulated: bool, settings: dict) 
         raise SystemExit(f"--reuse: cannot read the previous rows from {path}: {exc}")
     before, now = _dotted(previous["settings"]), _dotted(settings)
     for name in names:
-        keys = BASELINE_SETTINGS.get(name, now)
+        keys = BASELINE_SETTINGS.get(name, [k for k in now if not k.startswith("poisson.")])
         differ = {k: (before.get(k), now.get(k)) for k in keys if before.get(k) != now.get(k)}
         if differ:
             raise SystemExit(f"--reuse: row {name} of the previous run used other settings (previous, "
