@@ -46,7 +46,7 @@ import torch  # noqa: E402
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import config_from_flat  # noqa: E402
-from hessianforge_ros.device import pick_device  # noqa: E402
+from hessianforge_ros.device import describe_device, pick_device  # noqa: E402
 from hessianforge_ros.octree import FeatureOctree  # noqa: E402
 from hessianforge_ros.sampling import SURFACE, sample_scan  # noqa: E402
 
@@ -260,9 +260,7 @@ def main(argv=None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = pick_device(args.device)
-    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    print(f"device: {device} ({device_name}), torch {torch.__version__}, "
-          f"{torch.get_num_threads()} CPU thread(s)\n", flush=True)
+    print(describe_device(device) + "\n", flush=True)
 
     rows, skipped = [], []
     for batch in args.batch_sizes:

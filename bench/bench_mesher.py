@@ -38,7 +38,7 @@ import torch  # noqa: E402
 from hessianforge_ros.simulation import analytic as scenes
 from hessianforge_ros import atomic  # noqa: E402
 from hessianforge_ros.config import config_from_flat  # noqa: E402
-from hessianforge_ros.device import pick_device  # noqa: E402
+from hessianforge_ros.device import describe_device, pick_device  # noqa: E402
 from hessianforge_ros.field import NeuralSDF  # noqa: E402
 from hessianforge_ros.mesher import Mesher  # noqa: E402
 from hessianforge_ros.ingest import scan_leaves  # noqa: E402
@@ -170,9 +170,7 @@ def main(argv=None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = pick_device(args.device)
-    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    print(f"device: {device} ({device_name}), torch {torch.__version__}, "
-          f"{torch.get_num_threads()} CPU thread(s)", flush=True)
+    print(describe_device(device), flush=True)
 
     fields, info = build_fields(args.fields, args.scans, args.max_range, args.train_steps, device)
     if "train_s" in info:

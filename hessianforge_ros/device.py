@@ -11,3 +11,9 @@ def pick_device(name: str = "auto") -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("device 'cuda' was asked for but torch sees no CUDA device")
     return torch.device(name)
+
+
+def describe_device(device: torch.device) -> str:
+    """One line naming the device, the torch version and the CPU threads, for benchmark logs."""
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    return f"device: {device} ({name}), torch {torch.__version__}, {torch.get_num_threads()} CPU thread(s)"
