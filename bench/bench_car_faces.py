@@ -102,9 +102,7 @@ def plot(panels: list, window: list[float], path: Path) -> None:
             ax.set_aspect("equal")
             fig.colorbar(sc, ax=ax, fraction=0.02)
     fig.tight_layout()
-    with atomic.atomic_path(path) as temporary:
-        fig.savefig(temporary, format="png", dpi=80)
-    plt.close(fig)
+    atomic.save_png(fig, path, dpi=80)
 
 
 def main(argv=None) -> int:

@@ -171,9 +171,7 @@ def plot(points: np.ndarray, cause: np.ndarray, path: Path) -> None:
     ax.set_title("observed ground truth left unmeshed, by cause (top view)")
     ax.legend(markerscale=15, fontsize=7, loc="upper right")
     fig.tight_layout()
-    with atomic.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    atomic.save_png(fig, path, dpi=110)
 
 
 def main(argv=None) -> int:

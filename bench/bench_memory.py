@@ -321,9 +321,7 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title(f"Memory on a {result['km']:g} km drive, out and back" + (f", {laps} times" if laps > 1 else ""))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    with atomic.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
+    atomic.save_png(fig, path, dpi=110)
 
 
 def main(argv=None) -> int:

@@ -84,8 +84,7 @@ def plot(points: np.ndarray, sets: list[tuple[str, np.ndarray]], path: Path) -> 
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    atomic.save_png(fig, path, dpi=110)
 
 
 def main(argv=None) -> int:

@@ -171,8 +171,7 @@ def render(runs: dict, summary: dict, path: Path) -> None:
     ax.set_title(f"{path.parent.name}: V-cycle vs + Hessian,\none dot per seed", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    atomic.save_png(fig, path, dpi=120)
 
 
 def main(argv=None) -> int:

@@ -51,6 +51,17 @@ def write_text(path: str | Path, text: str) -> None:
     write_bytes(path, text.encode())
 
 
+def save_png(fig, path: str | Path, dpi: float | None = None) -> None:
+    """Write the matplotlib figure ``fig`` to ``path`` as a PNG (at ``dpi``, else the figure's own),
+    atomically, and close it, written or not."""
+    import matplotlib.pyplot as plt  # only the callers that draw need matplotlib
+    try:
+        with atomic_path(path) as temporary:
+            fig.savefig(temporary, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+
+
 class _Recording:
     """A binary file that remembers the OSError of a failed write (a writer that wraps it in an
     error of its own, as torch.save does, loses the reason)."""

@@ -11,7 +11,7 @@ import os
 import numpy as np
 import trimesh
 
-from .atomic import atomic_path
+from .atomic import save_png
 
 BACKGROUND = (1.0, 1.0, 1.0)
 BASE_COLOUR = np.array([0.72, 0.74, 0.78])
@@ -67,6 +67,4 @@ def render_mesh_png(mesh: trimesh.Trimesh, path: str | os.PathLike, width: int =
     ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=14)
-    with atomic_path(path) as temporary:
-        fig.savefig(temporary, format="png", dpi=dpi)
-    plt.close(fig)
+    save_png(fig, path, dpi=dpi)

@@ -61,3 +61,23 @@ def test_full_and_read_only_disks_raise_their_reason_and_keep_the_old_files(disk
     assert not _leftovers(disk)
     atomic.write_with(disk / "map.pt", lambda handle: torch.save(state, handle))
     np.testing.assert_array_equal(torch.load(disk / "map.pt", weights_only=True)["features"].numpy(), 0.0)
+
+
+def test_a_figure_is_written_whole_and_closed_even_when_the_write_fails(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2, 1))
+    ax.plot([0, 1], [0, 1])
+    atomic.save_png(fig, tmp_path / "plots" / "a.png", dpi=50)
+    assert (tmp_path / "plots" / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not plt.fignum_exists(fig.number) and not _leftovers(tmp_path / "plots")
+
+    (tmp_path / "plots" / "b.png").write_bytes(b"old")
+    fig, _ = plt.subplots()
+    fig.savefig = lambda *args, **kwargs: (_ for _ in ()).throw(RuntimeError("cannot draw"))
+    with pytest.raises(RuntimeError, match="cannot draw"):
+        atomic.save_png(fig, tmp_path / "plots" / "b.png")
+    assert (tmp_path / "plots" / "b.png").read_bytes() == b"old"
+    assert not plt.fignum_exists(fig.number) and not _leftovers(tmp_path / "plots")
