@@ -59,7 +59,7 @@ from quality.report import comparisons, fmt, json_safe, markdown, surface_table,
 from quality.rows import (CPU_SMALL, ORDER, ROWS, PeakRSS, load_row_mesh, make_rows, overrides,
                           previous_rows, refine_row, run_settings, simulate)
 from quality.scoring import (evaluate_rows, observed_region, observed_rows, off_surface, region_samples,
-                             surface_points, whole_f)
+                             surface_points, harmonic_f)
 
 
 def parse_args(argv=None):
@@ -206,7 +206,8 @@ def main(argv=None) -> int:
     for name, result in seen.items():
         row = rows[name]
         row.update(result, whole_precision=100.0 - row["off_gt_pct"])
-        row["whole_f"] = whole_f(row["whole_precision"], row["observed_recall"])
+        row["whole_f"] = harmonic_f(row["whole_precision"], row["observed_recall"])
+        row["observed_f"] = harmonic_f(row["observed_precision"], row["observed_recall"])
     eval_s = time.perf_counter() - t0
 
     ordered = [rows[n] for n in names]

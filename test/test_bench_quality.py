@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from quality.baselines import RayTSDF  # noqa: E402
 from quality.report import comparisons  # noqa: E402
 from quality.rows import ORDER, previous_rows  # noqa: E402
-from quality.scoring import observed_row, off_surface, region_samples, surface_points, whole_f  # noqa: E402
+from quality.scoring import observed_row, off_surface, region_samples, surface_points, harmonic_f  # noqa: E402
 
 from hessianforge_ros import metrics  # noqa: E402
 from hessianforge_ros.simulation import SCENES  # noqa: E402
@@ -88,7 +88,12 @@ def test_the_whole_mesh_f_is_judged_against_the_best_baseline_by_its_own_figure(
     assert judged[0]["met"] and judged[0]["before"] == 93.0  # 95.5 >= 93 + 2
     rows["refine"]["whole_f"] = 94.9
     assert not [c for c in comparisons(rows) if "F whole" in c["what"]][0]["met"]
-    assert whole_f(100.0, 50.0) == pytest.approx(200.0 / 3) and whole_f(0.0, 0.0) == 0.0
+    for name, value in (("refine", 96.0), ("tsdf", 80.0), ("poisson", 96.5)):  # F obs., its own best
+        rows[name]["observed_f"] = value
+    judged = [c for c in comparisons(rows) if "F obs." in c["what"]]
+    assert len(judged) == 1 and "Poisson" in judged[0]["what"] and not judged[0]["met"]
+    assert harmonic_f(100.0, 50.0) == pytest.approx(200.0 / 3) and harmonic_f(0.0, 0.0) == 0.0
+    assert harmonic_f(float("nan"), 0.0) == 0.0  # no point of the mesh in the observed region
 
 
 def _sheet(x0, x1, y0, y1, z=0.0, edge=None):

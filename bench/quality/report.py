@@ -15,7 +15,7 @@ COLUMNS = [("accuracy_cm", "Acc. (cm)", 2), ("completeness_cm", "Comp. (cm)", 2)
            ("recall", "Rec. (%)", 1), ("f_score", "F (%)", 1),
            ("smoothness", "Smooth. (1/m)", 3), ("off_gt_m2", "Off GT (m²)", 0),
            ("whole_precision", "Whole prec. (%)", 1), ("observed_recall", "Obs. rec. (%)", 1),
-           ("whole_f", "F whole (%)", 1), ("time_s", "Time (s)", 1),
+           ("whole_f", "F whole (%)", 1), ("observed_f", "F obs. (%)", 1), ("time_s", "Time (s)", 1),
            ("peak_mb", "Peak mem (MB)", 0)]
 
 
@@ -80,7 +80,7 @@ def comparisons(rows: dict[str, dict]) -> list[dict]:
     if "tsdf" in rows:
         add("full method vs TSDF: F-score", rows["tsdf"]["f_score"], full["f_score"],
             full["f_score"] >= rows["tsdf"]["f_score"], ("met", "NOT met"))
-    for key, name in (("f_score", "F-score"), ("whole_f", "F whole")):
+    for key, name in (("f_score", "F-score"), ("whole_f", "F whole"), ("observed_f", "F obs.")):
         judged = [n for n in baselines if finite(rows[n].get(key))]
         if judged and finite(full.get(key)):
             best = max(judged, key=lambda n: rows[n][key])
@@ -131,7 +131,8 @@ def markdown(args, resolution: float, region, hidden_pct: float, ecfg, text: str
              "Whole prec.: the share of the whole mesh within the threshold of the ground truth; Obs. rec.: "
              "its recall of the ground truth inside the 0.25 m voxels that hold a hit of the scans (the "
              "region the scans observed, the same for every row, hidden ground truth left out); F whole: "
-             "the F-score of the two, the mesh as a user gets it. "
+             "the F-score of the two, the mesh as a user gets it; F obs.: the F-score of its precision "
+             "inside the observed region with that recall (surface beyond the region not counted). "
              "Time: wall time of the row; peak memory: peak resident memory of "
              "the row's own process" + (f" ({args.jobs} rows ran at once, sharing the CPU)" if args.jobs > 1 else "")
              + ".", "",

@@ -154,11 +154,16 @@ def observed_row(mesh: trimesh.Trimesh, gt_points: np.ndarray, region, ecfg, eva
     return {"observed_recall": result["recall"], "observed_precision": result["precision"]}
 
 
-def whole_f(whole_precision: float, observed_recall: float) -> float:
-    """F (%) of the mesh a user gets: the harmonic mean of the whole mesh's precision (its share
-    within the threshold of the GT, wherever it lies) and its recall of the observed GT."""
-    total = whole_precision + observed_recall
-    return 2.0 * whole_precision * observed_recall / total if total > 0 else 0.0
+def harmonic_f(precision: float, recall: float) -> float:
+    """F (%) of a precision and a recall (%), 0 where both are 0 or the precision is undefined (no
+    point of the mesh in the region). With the whole mesh's precision (its share within the
+    threshold of the GT, wherever it lies) and its observed recall: `F whole`, the mesh a user gets;
+    with its precision inside the observed region: `F obs.`, what an evaluator confined to the
+    observed region scores."""
+    if not math.isfinite(precision):
+        return 0.0
+    total = precision + recall
+    return 2.0 * precision * recall / total if total > 0 else 0.0
 
 
 def surface_points(sim_dir: Path, spacing: float = 0.1) -> tuple[np.ndarray, np.ndarray, list[str]]:
