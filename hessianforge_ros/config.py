@@ -157,6 +157,10 @@ class MesherConfig:
     hit_neighbours: int = _f(16, "a vertex may lie as far from its nearest hit cell as the radius that "
                              "holds this many other hit cells around it, clipped to [hit_distance_dense, "
                              "hit_distance] (0: hit_distance everywhere)", min=0)
+    unfitted_reach: float = _f(0.1, "allocated leaves with fewer than min_leaf_samples training samples "
+                               "are meshed too, but only where each vertex lies within this distance "
+                               "(m) of a hit cell's centre: there the field, carried over from the "
+                               "fitted leaves beside, meets measured points (0: not meshed)", min=0.0)
     local_radius: float = _f(25.0, "half-edge of the box re-meshed around the sensor (m)", min=0.0,
                              min_exclusive=True)
 

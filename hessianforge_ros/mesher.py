@@ -3,9 +3,11 @@
 Space is cut into cubic blocks of ``block_cells`` grid cells (edge ``block_cells * resolution`` m) on a
 global grid anchored at the origin, so neighbouring blocks share their boundary samples exactly. Only
 blocks overlapping allocated leaf nodes are meshed, and inside a block only *observed* cells keep their
-triangles: every leaf the cell overlaps is allocated and training samples fell in it
+triangles: every leaf the cell overlaps is allocated, and training samples fell in it
 (``min_leaf_samples``; leaves exist wherever a scan measured surface, but the field is only fitted
-where samples were drawn). Such a leaf is meshed up to its faces: a cell's corners on a face of
+where samples were drawn) or the triangle lies within ``unfitted_reach`` of a hit (an unfitted
+leaf beside fitted ones takes its field from them, right next to the points it holds, a guess
+farther out). Such a leaf is meshed up to its faces: a cell's corners on a face of
 the mapped region take the field's value from the allocated side (the field is continuous across
 faces). No surface is invented in unknown or unfitted space, nor behind observed surfaces: a cell
 also needs a free-side corner (u > 0) in a leaf seen free, one that the last ``free_side_depth``
@@ -217,13 +219,15 @@ class Mesher:
             grid = torch.from_numpy(np.concatenate([self._grid(b) for b in group]))
             shape = (len(group), n, n, n)
             lows = grid.numpy().reshape(shape + (3,))[:, :c, :c, :c].reshape(-1, 3)
-            fitted = cell_state(field, lows, self.res, self.cfg.min_leaf_samples)[1].reshape(len(group), c, c, c)
+            allocated, fitted = (m.reshape(len(group), c, c, c) for m in
+                                 cell_state(field, lows, self.res, self.cfg.min_leaf_samples))
+            meshable = allocated if self.cfg.unfitted_reach > 0 else fitted
             seen = np.ones(shape, dtype=bool)
-            if self.cfg.free_side_depth > 0:  # looked up at the fitted cells' corners only
-                at = np.flatnonzero(_corners_of(fitted))
+            if self.cfg.free_side_depth > 0:  # looked up at the meshable cells' corners only
+                at = np.flatnonzero(_corners_of(meshable))
                 seen = np.zeros(shape, dtype=bool)
                 seen.flat[at] = field.octree.seen_free(grid[torch.from_numpy(at)]).cpu().numpy()
-            candidate = fitted & _any_corner(seen)  # (G,c,c,c)
+            candidate = meshable & _any_corner(seen)  # (G,c,c,c)
             needed = _corners_of(candidate)
             at = np.flatnonzero(needed)
             sdf = np.full(needed.size, OUTSIDE_VALUE, dtype=np.float32)
@@ -234,42 +238,48 @@ class Mesher:
                 candidate &= ~_any_corner(unread)
                 sdf[np.isnan(sdf)] = OUTSIDE_VALUE
             sdf = sdf.reshape(shape)
-            for b, values, need, cand, free in zip(group, sdf, needed, candidate, seen & (sdf > 0)):
-                mesh = self._mesh_block(b, values, need, cand, free)
-                if mesh is not None and self.cfg.hit_distance > 0:
+            for b, values, need, cand, free, fit in zip(group, sdf, needed, candidate, seen & (sdf > 0), fitted):
+                mesh = self._mesh_block(b, values, need, cand, free, fit)
+                if mesh is not None and (self.cfg.hit_distance > 0 or not mesh[2].all()):
                     mesh = self._near_hits(field, *mesh)
                 if mesh is not None:
-                    out[tuple(int(v) for v in b)] = mesh
+                    out[tuple(int(v) for v in b)] = mesh[:2]
             if progress is not None:
                 progress(g + len(group), len(blocks))
         return out
 
-    def _near_hits(self, field: NeuralSDF, verts: np.ndarray, faces: np.ndarray):
-        """A block's mesh (V,3) m, (F,3) without the triangles that have a vertex farther from the
-        nearest hit cell's centre than that cell's reach (``hit_reach``); None when none is left."""
-        far = self.cfg.hit_distance
+    def _near_hits(self, field: NeuralSDF, verts: np.ndarray, faces: np.ndarray, fitted: np.ndarray):
+        """A block's mesh (V,3) m, (F,3), with (F,) bool its faces in fitted cells, without the
+        triangles that have a vertex farther from the nearest hit cell's centre than that cell's
+        reach (``hit_reach``; all kept when ``hit_distance`` is 0) or, in an unfitted cell, than
+        ``unfitted_reach``; None when none is left."""
+        cfg = self.cfg
+        far = max(cfg.hit_distance, cfg.unfitted_reach)
         centres = hit_cells_near(field, verts, far)
         if len(centres) == 0:
             return None
         d, nearest = cKDTree(centres).query(verts, k=1, distance_upper_bound=far)
-        near = np.isfinite(d)
-        loose = np.flatnonzero(near & (d > self.cfg.hit_distance_dense))
-        if self.cfg.hit_neighbours and loose.size:
+        near = d <= cfg.hit_distance if cfg.hit_distance > 0 else np.ones(len(verts), dtype=bool)
+        loose = np.flatnonzero(near & (d > cfg.hit_distance_dense))
+        if cfg.hit_distance > 0 and cfg.hit_neighbours and loose.size:
             cells, inverse = np.unique(nearest[loose], return_inverse=True)
-            around = cKDTree(hit_cells_near(field, centres[cells], far))
-            near[loose] = d[loose] <= hit_reach(around, centres[cells], self.cfg)[inverse]
-        faces = faces[near[faces].all(axis=1)]
+            around = cKDTree(hit_cells_near(field, centres[cells], cfg.hit_distance))
+            near[loose] = d[loose] <= hit_reach(around, centres[cells], cfg)[inverse]
+        close = d <= cfg.unfitted_reach
+        keep = near[faces].all(axis=1) & (fitted | close[faces].all(axis=1))
+        faces = faces[keep]
         if faces.shape[0] == 0:
             return None
         used, faces = np.unique(faces, return_inverse=True)
-        return verts[used], faces.reshape(-1, 3)
+        return verts[used], faces.reshape(-1, 3), fitted[keep]
 
     def _mesh_block(self, block, values: np.ndarray, needed: np.ndarray, candidate: np.ndarray,
-                    free: np.ndarray):
+                    free: np.ndarray, fitted: np.ndarray):
         """Mesh one block: SDF ``values`` (n,n,n), evaluated where ``needed`` (the corners of the
         ``candidate`` cells (c,c,c)), free-side samples (u > 0) in leaves seen free ``free``
-        (n,n,n); None when nothing is kept. A candidate cell keeps its triangles when one of its
-        corners is free."""
+        (n,n,n), the cells in fitted leaves ``fitted`` (c,c,c): (vertices (V,3) m, faces (F,3),
+        (F,) bool the faces in fitted cells), or None when nothing is kept. A candidate cell keeps
+        its triangles when one of its corners is free."""
         c = self.cells
         observed = candidate & _any_corner(free[None])[0]
         if not observed.any():
@@ -280,12 +290,14 @@ class Mesher:
         verts, faces, _, _ = marching_cubes(values, level=0.0, gradient_direction="descent")
         # Each triangle lies in one cell; keep those whose cell was observed.
         cell = np.clip(np.floor(verts[faces].mean(axis=1)).astype(np.int64), 0, c - 1)
-        faces = faces[observed[cell[:, 0], cell[:, 1], cell[:, 2]]]
+        kept = observed[cell[:, 0], cell[:, 1], cell[:, 2]]
+        faces, cell = faces[kept], cell[kept]
         if faces.shape[0] == 0:
             return None
         used, faces = np.unique(faces, return_inverse=True)
         origin = np.asarray(block) * c
-        return (verts[used] + origin) * self.res, faces.reshape(-1, 3)
+        return ((verts[used] + origin) * self.res, faces.reshape(-1, 3),
+                fitted[cell[:, 0], cell[:, 1], cell[:, 2]])
 
     def estimate_seconds(self, field: NeuralSDF, sample: int = 16) -> float:
         """Seconds a full mesh of ``field`` would take: the pace of meshing ``sample`` of its

@@ -245,9 +245,12 @@ def test_a_leaf_is_meshed_up_to_its_faces_where_no_leaf_lies_beyond():
     assert (mesh.vertices.max(axis=0) <= np.array([3 * w, w, w]) + 1e-5).all()
 
 
-def test_allocated_leaves_without_training_samples_are_not_meshed():
-    """Leaves exist wherever a scan measured surface; only cells in leaves that samples fell in are
-    meshed, so a sheet allocated but never fitted leaves no surface."""
+def test_allocated_leaves_without_training_samples_are_meshed_only_next_to_their_hits():
+    """Leaves exist wherever a scan measured surface, but the field is fitted only in leaves that
+    samples fell in. A sheet fitted at x < 0 and hit, beyond, only along the line y = 0.0125 m:
+    the unfitted half is meshed in a strip within ``unfitted_reach`` of that line's hit cells (the
+    field carried over meets measured points there), not at all with ``unfitted_reach`` 0, and
+    whole when every allocated leaf counts as fitted (``min_leaf_samples`` 0)."""
     cfg = mesher_config()
     field = ExactField(cfg, fn=lambda p: p[:, 2] - 0.011)
     w = field.octree.leaf_size
@@ -258,15 +261,23 @@ def test_allocated_leaves_without_training_samples_are_not_meshed():
     for z in (-0.5 * w, 0.5 * w):
         layer = torch.from_numpy(np.c_[pts, np.full(len(pts), z)].astype(np.float32))
         field.octree.allocate(layer)  # the whole sheet
-        field.octree.mark_hits(layer)
+        field.octree.mark_hits(layer[torch.from_numpy(fitted)])
         field.octree.add_support(layer[torch.from_numpy(fitted)])  # samples only at x < 0
         field.octree.add_seen(layer)
-    mesh = Mesher(cfg.mesher).full_mesh(field)
-    v = mesh.vertices
-    assert len(mesh.faces) > 1000 and v[:, 0].min() < -2.5
-    assert v[:, 0].max() <= 1e-6  # the last fitted leaves end at x = 0
-    everything = Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, "min_leaf_samples": 0})).full_mesh(field)
-    assert everything.vertices[:, 0].max() > 2.5
+    q = w / 4
+    line = np.c_[(np.arange(0, 60) + 0.5) * q, np.full(60, 0.5 * q), np.full(60, 0.011)]
+    field.octree.mark_hits(torch.from_numpy(line.astype(np.float32)))
+    with_mesher = lambda **kw: Mesher(type(cfg.mesher)(**{**cfg.mesher.__dict__, **kw})).full_mesh(field).vertices
+    v = with_mesher()
+    assert len(v) > 1000 and v[:, 0].min() < -2.5
+    beyond = v[v[:, 0] > RES]
+    assert beyond[:, 0].max() > 2.5
+    centres = (np.floor(line / q) + 0.5) * q
+    d, _ = scipy.spatial.cKDTree(centres).query(beyond)
+    assert d.max() <= cfg.mesher.unfitted_reach + 1e-6 and np.ptp(beyond[:, 1]) >= RES
+    assert with_mesher(unfitted_reach=0.0)[:, 0].max() <= 1e-6  # the last fitted leaves end at x = 0
+    everything = with_mesher(min_leaf_samples=0, hit_distance=0.0)
+    assert everything[:, 0].max() > 2.5 and np.abs(everything[everything[:, 0] > RES][:, 1]).max() > 2.5
 
 
 def hit_sheet(cfg, hits: np.ndarray):
